@@ -1,0 +1,1 @@
+//! Classify change-region crops with an ONNX image classifier (MobileNetV2) on tract, and the map-update policy.

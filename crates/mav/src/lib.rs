@@ -1,0 +1,1 @@
+//! MAVLink ingest: connections, QGroundControl .tlog files, time sync, and a time-indexed vehicle pose buffer.

@@ -1,0 +1,1 @@
+//! A pure-Rust SIFT extractor whose keypoints and descriptors match COLMAP's (VLFeat) CPU SIFT.
