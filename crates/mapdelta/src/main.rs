@@ -1,6 +1,12 @@
-//! `mapdelta`: the command-line tool. Subcommands are thin glue over the library crates.
+//! `mapdelta`: the command-line tool. Each subcommand lives in its own module and is thin glue
+//! over the library crates: parse arguments, call the library, print or write the result.
 
 use clap::{Parser, Subcommand};
+
+mod cmd_classify;
+mod cmd_features;
+mod cmd_map;
+mod cmd_sim;
 
 /// mapdelta: tells a drone what has changed in a place it already mapped.
 #[derive(Debug, Parser)]
@@ -11,13 +17,37 @@ struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-enum Command {}
+enum Command {
+    /// Build, verify and inspect binary map files (.mdm).
+    Map(cmd_map::Args),
+    /// Extract SIFT features from images (COLMAP-compatible).
+    Features(cmd_features::Args),
+    /// Classify images with the ONNX classifier.
+    Classify(cmd_classify::Args),
+    /// Run the thesis change-detection simulator.
+    Sim(cmd_sim::Args),
+}
 
-fn main() -> anyhow::Result<()> {
+fn main() -> std::process::ExitCode {
     tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
         .with_writer(std::io::stderr)
         .init();
     let cli = Cli::parse();
-    match cli.command {}
+    let result = match cli.command {
+        Command::Map(args) => cmd_map::run(args),
+        Command::Features(args) => cmd_features::run(args),
+        Command::Classify(args) => cmd_classify::run(args),
+        Command::Sim(args) => cmd_sim::run(args),
+    };
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
 }
