@@ -1,1 +1,553 @@
 //! Exact, deterministic, grid-accelerated DBSCAN over 2D points, label-identical to scikit-learn.
+//!
+//! Semantics (those of `sklearn.cluster.DBSCAN` with the euclidean metric):
+//! - the neighbourhood of a point is every point at euclidean distance `<= eps` (the point itself
+//!   included), tested as `dx*dx + dy*dy <= eps*eps` in `f64`, which is what scikit-learn's
+//!   kd-tree radius query computes for 2D float64 data;
+//! - a point is *core* when its neighbourhood holds at least `min_points` points;
+//! - clusters are numbered 0, 1, ... in the order scikit-learn discovers them: it walks the points
+//!   in index order and, at each not-yet-labelled core point, expands a whole cluster before going
+//!   on. A border point reachable from several clusters therefore gets the label of the cluster
+//!   whose lowest-index core point comes first, exactly like scikit-learn
+//!   (`sklearn/cluster/_dbscan_inner.pyx`);
+//! - points in no cluster are noise, label [`NOISE`] (-1).
+//!
+//! Neighbour search uses a uniform grid with a cell side slightly larger than `eps` (so a
+//! neighbourhood always lies within the 3x3 cells around a point); the grid is dense (counting
+//! sort, O(n)) when the bounding box holds at most a few cells per point, otherwise the cells are
+//! sorted and looked up by binary search. For bounded point density the run time is O(n).
+//!
+//! ```
+//! use mapdelta_dbscan::{dbscan, DbscanParams, NOISE};
+//! let points = [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [10.0, 10.0]];
+//! let c = dbscan(&points, &DbscanParams { eps_px: 1.0, min_points: 2 }).unwrap();
+//! assert_eq!(c.labels, vec![0, 0, 0, NOISE]);
+//! assert_eq!(c.num_clusters, 1);
+//! ```
+
+use thiserror::Error;
+
+/// Label of a point that belongs to no cluster.
+pub const NOISE: i32 = -1;
+
+/// Relative enlargement of the grid cell over `eps`: absorbs the rounding of the cell-coordinate
+/// division so two points within `eps` never land more than one cell apart.
+const CELL_MARGIN: f64 = 1e-6;
+
+/// Largest supported bounding-box extent in cells along an axis. Beyond it the rounding error of
+/// the cell coordinate could exceed [`CELL_MARGIN`].
+const MAX_CELLS_PER_AXIS: f64 = 1e9;
+
+/// The dense grid is used while it has at most this many cells per point (plus a constant).
+const DENSE_CELLS_PER_POINT: usize = 4;
+/// Constant allowance of dense cells regardless of the point count.
+const DENSE_CELLS_BASE: usize = 4096;
+
+/// DBSCAN parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DbscanParams {
+    /// Neighbourhood radius (inclusive), pixels. Must be finite and > 0.
+    pub eps_px: f64,
+    /// Minimum neighbourhood size of a core point, the point itself included (scikit-learn's
+    /// `min_samples`). Must be >= 1.
+    pub min_points: usize,
+}
+
+/// Errors of [`dbscan`] / [`Dbscan::run`].
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum DbscanError {
+    /// `eps_px` is not a finite positive number.
+    #[error("eps must be finite and > 0, got {eps_px}")]
+    InvalidEps {
+        /// The rejected radius.
+        eps_px: f64,
+    },
+    /// `min_points` is zero.
+    #[error("min_points must be >= 1, got {min_points}")]
+    InvalidMinPoints {
+        /// The rejected count.
+        min_points: usize,
+    },
+    /// A coordinate is NaN or infinite.
+    #[error("point {index} has a non-finite coordinate ({x}, {y})")]
+    NonFinitePoint {
+        /// Index of the point in the input.
+        index: usize,
+        /// Its x coordinate.
+        x: f32,
+        /// Its y coordinate.
+        y: f32,
+    },
+    /// The points span more than 1e9 cells of side eps along an axis.
+    #[error("points span {extent} along an axis, more than 1e9 * eps ({eps_px})")]
+    ExtentTooLarge {
+        /// The larger bounding-box side.
+        extent: f64,
+        /// The radius.
+        eps_px: f64,
+    },
+}
+
+/// Result of a DBSCAN run, index-aligned with the input points.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct Clustering {
+    /// Cluster label of each point: 0..num_clusters, or [`NOISE`].
+    pub labels: Vec<i32>,
+    /// Whether each point is a core point.
+    pub is_core: Vec<bool>,
+    /// Number of clusters found.
+    pub num_clusters: usize,
+}
+
+impl Clustering {
+    /// Indices of the points of each cluster, in increasing index order; entry `k` is cluster `k`.
+    pub fn members(&self) -> Vec<Vec<u32>> {
+        let mut out = vec![Vec::new(); self.num_clusters];
+        for (i, &label) in self.labels.iter().enumerate() {
+            if let Some(list) = usize::try_from(label).ok().and_then(|l| out.get_mut(l)) {
+                list.push(i as u32);
+            }
+        }
+        out
+    }
+}
+
+/// Cell lookup of the grid: cells are numbered row-major (`cy * nx + cx`).
+#[derive(Debug, Default)]
+enum CellIndex {
+    /// No grid built yet.
+    #[default]
+    Empty,
+    /// `starts[c]..starts[c + 1]` is the range of sorted points in cell `c`; length nx*ny + 1.
+    Dense { starts: Vec<u32> },
+    /// Occupied cells sorted by key, with the start of each in the sorted point order; a final
+    /// sentinel start equals n.
+    Sparse { keys: Vec<u64>, starts: Vec<u32> },
+}
+
+/// A reusable DBSCAN runner: keeps its scratch buffers between runs so a per-frame call does not
+/// allocate once warmed up. Deterministic: the result depends only on the input.
+#[derive(Debug, Default)]
+pub struct Dbscan {
+    /// Points sorted by cell, as f64 (x, y).
+    sorted_xy: Vec<[f64; 2]>,
+    /// Original index of each sorted point.
+    sorted_index: Vec<u32>,
+    /// Cell key of each input point.
+    point_cell: Vec<u64>,
+    /// Cell coordinates of each input point.
+    point_cxy: Vec<[u32; 2]>,
+    /// Neighbour count of each input point.
+    counts: Vec<u32>,
+    cells: CellIndex,
+    nx: u64,
+    ny: u64,
+    stack: Vec<u32>,
+    scratch_keys: Vec<(u64, u32)>,
+}
+
+impl Dbscan {
+    /// A runner with empty scratch buffers.
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// Cluster `points` into `out` (its buffers are reused).
+    pub fn run(
+        &mut self,
+        points: &[[f32; 2]],
+        params: &DbscanParams,
+        out: &mut Clustering,
+    ) -> Result<(), DbscanError> {
+        let eps = params.eps_px;
+        if !(eps.is_finite() && eps > 0.0) {
+            return Err(DbscanError::InvalidEps { eps_px: eps });
+        }
+        if params.min_points == 0 {
+            return Err(DbscanError::InvalidMinPoints {
+                min_points: params.min_points,
+            });
+        }
+        let n = points.len();
+        if n > u32::MAX as usize - 1 {
+            // Indices are stored as u32; 4 billion features per frame is not a real input.
+            return Err(DbscanError::ExtentTooLarge {
+                extent: n as f64,
+                eps_px: eps,
+            });
+        }
+        out.labels.clear();
+        out.labels.resize(n, NOISE);
+        out.is_core.clear();
+        out.is_core.resize(n, false);
+        out.num_clusters = 0;
+        if n == 0 {
+            return Ok(());
+        }
+        self.build_grid(points, eps)?;
+        let eps_sq = eps * eps;
+
+        // Pass 1: neighbour counts -> core flags.
+        self.counts.clear();
+        self.counts.resize(n, 0);
+        for (i, point) in points.iter().enumerate() {
+            let mut count = 0u32;
+            self.for_each_neighbour(i, to_f64(*point), eps_sq, |_| count += 1);
+            self.counts[i] = count;
+        }
+        for (core, &count) in out.is_core.iter_mut().zip(&self.counts) {
+            *core = count as usize >= params.min_points;
+        }
+
+        // Pass 2: scikit-learn's expansion order. Labelling at push time instead of pop time gives
+        // the same labels (one cluster is expanded completely before the next starts) and keeps
+        // the stack free of duplicates.
+        let mut stack = std::mem::take(&mut self.stack);
+        let mut label = 0i32;
+        for start in 0..n {
+            if out.labels[start] != NOISE || !out.is_core[start] {
+                continue;
+            }
+            out.labels[start] = label;
+            stack.clear();
+            stack.push(start as u32);
+            while let Some(i) = stack.pop() {
+                let i = i as usize;
+                if !out.is_core[i] {
+                    continue;
+                }
+                let p = to_f64(points[i]);
+                let labels = &mut out.labels;
+                self.for_each_neighbour(i, p, eps_sq, |j| {
+                    let j = j as usize;
+                    if labels[j] == NOISE {
+                        labels[j] = label;
+                        stack.push(j as u32);
+                    }
+                });
+            }
+            label += 1;
+        }
+        self.stack = stack;
+        out.num_clusters = label as usize;
+        Ok(())
+    }
+
+    /// Assign cells, sort points by cell and build the cell index.
+    fn build_grid(&mut self, points: &[[f32; 2]], eps: f64) -> Result<(), DbscanError> {
+        let n = points.len();
+        let (mut min_x, mut min_y) = (f64::INFINITY, f64::INFINITY);
+        let (mut max_x, mut max_y) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+        for (index, p) in points.iter().enumerate() {
+            if !(p[0].is_finite() && p[1].is_finite()) {
+                return Err(DbscanError::NonFinitePoint {
+                    index,
+                    x: p[0],
+                    y: p[1],
+                });
+            }
+            let [x, y] = to_f64(*p);
+            min_x = min_x.min(x);
+            min_y = min_y.min(y);
+            max_x = max_x.max(x);
+            max_y = max_y.max(y);
+        }
+        let cell = eps * (1.0 + CELL_MARGIN);
+        let extent = (max_x - min_x).max(max_y - min_y);
+        if extent / cell > MAX_CELLS_PER_AXIS {
+            return Err(DbscanError::ExtentTooLarge {
+                extent,
+                eps_px: eps,
+            });
+        }
+        self.nx = ((max_x - min_x) / cell).floor() as u64 + 1;
+        self.ny = ((max_y - min_y) / cell).floor() as u64 + 1;
+        self.point_cell.clear();
+        self.point_cxy.clear();
+        for p in points {
+            let [x, y] = to_f64(*p);
+            let cx = (((x - min_x) / cell).floor() as u64).min(self.nx - 1);
+            let cy = (((y - min_y) / cell).floor() as u64).min(self.ny - 1);
+            self.point_cxy.push([cx as u32, cy as u32]);
+            self.point_cell.push(cy * self.nx + cx);
+        }
+        let num_cells = self.nx.saturating_mul(self.ny);
+        let dense_limit = (DENSE_CELLS_PER_POINT * n + DENSE_CELLS_BASE) as u64;
+        self.sorted_xy.clear();
+        self.sorted_xy.resize(n, [0.0; 2]);
+        self.sorted_index.clear();
+        self.sorted_index.resize(n, 0);
+        if num_cells <= dense_limit {
+            // Counting sort by cell (stable: within a cell, increasing index).
+            let mut starts = match std::mem::take(&mut self.cells) {
+                CellIndex::Dense { starts } => starts,
+                _ => Vec::new(),
+            };
+            starts.clear();
+            starts.resize(num_cells as usize + 1, 0);
+            for &c in &self.point_cell {
+                starts[c as usize + 1] += 1;
+            }
+            for c in 0..num_cells as usize {
+                starts[c + 1] += starts[c];
+            }
+            let mut fill = starts.clone();
+            for (i, &c) in self.point_cell.iter().enumerate() {
+                let slot = fill[c as usize] as usize;
+                fill[c as usize] += 1;
+                self.sorted_xy[slot] = to_f64(points[i]);
+                self.sorted_index[slot] = i as u32;
+            }
+            self.cells = CellIndex::Dense { starts };
+        } else {
+            self.scratch_keys.clear();
+            self.scratch_keys.extend(
+                self.point_cell
+                    .iter()
+                    .enumerate()
+                    .map(|(i, &c)| (c, i as u32)),
+            );
+            self.scratch_keys.sort_unstable();
+            let mut keys = Vec::new();
+            let mut starts = Vec::new();
+            for (slot, &(c, i)) in self.scratch_keys.iter().enumerate() {
+                if keys.last() != Some(&c) {
+                    keys.push(c);
+                    starts.push(slot as u32);
+                }
+                self.sorted_xy[slot] = to_f64(points[i as usize]);
+                self.sorted_index[slot] = i;
+            }
+            starts.push(n as u32);
+            self.cells = CellIndex::Sparse { keys, starts };
+        }
+        Ok(())
+    }
+
+    /// Call `f(j)` for every point `j` (original index) with squared distance <= `eps_sq` to
+    /// point `i` at `p` (including `i` itself).
+    #[inline]
+    fn for_each_neighbour(&self, i: usize, p: [f64; 2], eps_sq: f64, mut f: impl FnMut(u32)) {
+        let [cx, cy] = self.point_cxy[i];
+        let (cx, cy) = (u64::from(cx), u64::from(cy));
+        let x_lo = cx.saturating_sub(1);
+        let x_hi = (cx + 1).min(self.nx - 1);
+        let y_lo = cy.saturating_sub(1);
+        let y_hi = (cy + 1).min(self.ny - 1);
+        for row in y_lo..=y_hi {
+            let first = row * self.nx + x_lo;
+            let last = row * self.nx + x_hi;
+            let range = match &self.cells {
+                CellIndex::Empty => 0..0,
+                CellIndex::Dense { starts } => {
+                    starts[first as usize] as usize..starts[last as usize + 1] as usize
+                }
+                CellIndex::Sparse { keys, starts } => {
+                    let a = keys.partition_point(|&k| k < first);
+                    let b = keys.partition_point(|&k| k <= last);
+                    starts[a] as usize..starts[b] as usize
+                }
+            };
+            let xy = &self.sorted_xy[range.clone()];
+            let idx = &self.sorted_index[range];
+            for (q, &j) in xy.iter().zip(idx) {
+                let dx = p[0] - q[0];
+                let dy = p[1] - q[1];
+                if dx * dx + dy * dy <= eps_sq {
+                    f(j);
+                }
+            }
+        }
+    }
+}
+
+#[inline]
+fn to_f64(p: [f32; 2]) -> [f64; 2] {
+    [f64::from(p[0]), f64::from(p[1])]
+}
+
+/// Cluster `points` (pixels) with DBSCAN; see the crate docs for the exact semantics.
+pub fn dbscan(points: &[[f32; 2]], params: &DbscanParams) -> Result<Clustering, DbscanError> {
+    let mut out = Clustering::default();
+    Dbscan::new().run(points, params, &mut out)?;
+    Ok(out)
+}
+
+/// O(n^2) reference: scikit-learn's algorithm transcribed literally (neighbourhood lists, then the
+/// stack expansion of `_dbscan_inner.pyx` labelling at pop time). For tests and benchmarks.
+pub fn dbscan_reference(
+    points: &[[f32; 2]],
+    params: &DbscanParams,
+) -> Result<Clustering, DbscanError> {
+    let eps = params.eps_px;
+    if !(eps.is_finite() && eps > 0.0) {
+        return Err(DbscanError::InvalidEps { eps_px: eps });
+    }
+    if params.min_points == 0 {
+        return Err(DbscanError::InvalidMinPoints {
+            min_points: params.min_points,
+        });
+    }
+    for (index, p) in points.iter().enumerate() {
+        if !(p[0].is_finite() && p[1].is_finite()) {
+            return Err(DbscanError::NonFinitePoint {
+                index,
+                x: p[0],
+                y: p[1],
+            });
+        }
+    }
+    let eps_sq = eps * eps;
+    let n = points.len();
+    let neighbourhoods: Vec<Vec<usize>> = (0..n)
+        .map(|i| {
+            let p = to_f64(points[i]);
+            (0..n)
+                .filter(|&j| {
+                    let q = to_f64(points[j]);
+                    let (dx, dy) = (p[0] - q[0], p[1] - q[1]);
+                    dx * dx + dy * dy <= eps_sq
+                })
+                .collect()
+        })
+        .collect();
+    let is_core: Vec<bool> = neighbourhoods
+        .iter()
+        .map(|nb| nb.len() >= params.min_points)
+        .collect();
+    let mut labels = vec![NOISE; n];
+    let mut label = 0i32;
+    let mut stack = Vec::new();
+    for start in 0..n {
+        if labels[start] != NOISE || !is_core[start] {
+            continue;
+        }
+        let mut i = start;
+        loop {
+            if labels[i] == NOISE {
+                labels[i] = label;
+                if is_core[i] {
+                    stack.extend(neighbourhoods[i].iter().filter(|&&v| labels[v] == NOISE));
+                }
+            }
+            match stack.pop() {
+                Some(v) => i = v,
+                None => break,
+            }
+        }
+        label += 1;
+    }
+    Ok(Clustering {
+        labels,
+        is_core,
+        num_clusters: label as usize,
+    })
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    fn params(eps_px: f64, min_points: usize) -> DbscanParams {
+        DbscanParams { eps_px, min_points }
+    }
+
+    #[test]
+    fn rejects_bad_parameters_and_points() {
+        let pts = [[0.0f32, 0.0]];
+        assert!(matches!(
+            dbscan(&pts, &params(0.0, 2)),
+            Err(DbscanError::InvalidEps { .. })
+        ));
+        assert!(matches!(
+            dbscan(&pts, &params(f64::NAN, 2)),
+            Err(DbscanError::InvalidEps { .. })
+        ));
+        assert!(matches!(
+            dbscan(&pts, &params(1.0, 0)),
+            Err(DbscanError::InvalidMinPoints { .. })
+        ));
+        let bad = [[0.0f32, 0.0], [f32::NAN, 1.0]];
+        assert!(matches!(
+            dbscan(&bad, &params(1.0, 1)),
+            Err(DbscanError::NonFinitePoint { index: 1, .. })
+        ));
+        let far = [[0.0f32, 0.0], [1e12, 0.0]];
+        assert!(matches!(
+            dbscan(&far, &params(1e-3, 1)),
+            Err(DbscanError::ExtentTooLarge { .. })
+        ));
+    }
+
+    #[test]
+    fn empty_and_single() {
+        let c = dbscan(&[], &params(1.0, 1)).unwrap();
+        assert_eq!(c.num_clusters, 0);
+        assert!(c.labels.is_empty());
+        let c = dbscan(&[[5.0, 5.0]], &params(1.0, 1)).unwrap();
+        assert_eq!(c.labels, vec![0]);
+        let c = dbscan(&[[5.0, 5.0]], &params(1.0, 2)).unwrap();
+        assert_eq!(c.labels, vec![NOISE]);
+    }
+
+    #[test]
+    fn tie_at_exactly_eps_is_a_neighbour() {
+        // 3-4-5 triangle: distance exactly 5.
+        let pts = [[0.0, 0.0], [3.0, 4.0]];
+        assert_eq!(dbscan(&pts, &params(5.0, 2)).unwrap().labels, vec![0, 0]);
+        assert_eq!(
+            dbscan(&pts, &params(4.999, 2)).unwrap().labels,
+            vec![NOISE, NOISE]
+        );
+    }
+
+    #[test]
+    fn border_point_goes_to_first_discovered_cluster() {
+        // Two cores (indices 1 and 2) with min_points = 4; point 0 sits between them and
+        // is a border of both. Cluster 0 is the one of core index 1 (discovered first).
+        let pts = [
+            [5.0, 0.0],  // 0: border of both
+            [10.0, 0.0], // 1: core of right cluster
+            [0.0, 0.0],  // 2: core of left cluster
+            [11.0, 0.0],
+            [12.0, 0.0],
+            [-1.0, 0.0],
+            [-2.0, 0.0],
+        ];
+        let c = dbscan(&pts, &params(5.0, 4)).unwrap();
+        let r = dbscan_reference(&pts, &params(5.0, 4)).unwrap();
+        assert_eq!(c, r);
+        assert_eq!(c.labels[0], 0);
+        assert_eq!(c.labels[1], 0);
+        assert_eq!(c.labels[2], 1);
+        assert!(!c.is_core[0]);
+    }
+
+    #[test]
+    fn sparse_grid_path_matches_reference() {
+        // Extent/eps large relative to n forces the sorted-cell lookup.
+        let mut pts = Vec::new();
+        let mut s = 12345u64;
+        for _ in 0..300 {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let x = (s >> 40) as f32 / 16.0;
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let y = (s >> 40) as f32 / 16.0;
+            pts.push([x, y]);
+            pts.push([x + 0.5, y]);
+            pts.push([x, y + 0.75]);
+        }
+        let p = params(1.0, 2);
+        let mut runner = Dbscan::new();
+        let mut out = Clustering::default();
+        runner.run(&pts, &p, &mut out).unwrap();
+        assert!(matches!(runner.cells, CellIndex::Sparse { .. }));
+        assert_eq!(out, dbscan_reference(&pts, &p).unwrap());
+        assert!(out.num_clusters >= 250);
+    }
+}
