@@ -1,1 +1,27 @@
-//! Change detection: project the map into a frame, directed-search matching, pose refinement, change regions.
+//! Change detection: project the map into a frame, directed-search matching, pose refinement,
+//! change regions.
+//!
+//! Pipeline per frame (see `docs/detect.md`): [`projection`] turns the map and a reported pose
+//! with its uncertainty into [`ProjectedPoint`]s with search radii; [`matching::directed_match`]
+//! matches frame features only against the points whose search circle contains them;
+//! refinement re-estimates the pose from the matches and a second, tighter pass follows;
+//! [`regions`] clusters what stayed unmatched.
+
+pub mod distance;
+pub mod error;
+pub mod features;
+pub mod matching;
+pub mod projection;
+pub mod refine;
+pub mod regions;
+
+pub use distance::{Descriptor, Kernel};
+pub use error::DetectError;
+pub use features::{FrameFeatures, Keypoint};
+pub use matching::{directed_match, Match, MatchConfig, MatchResult, UnmatchedReason};
+pub use projection::{PoseCovariance, PoseUncertainty, ProjectedPoint};
+pub use refine::{
+    refine_pose, CamFromWorld, CameraProjection, Correspondence, RefineConfig, RefineOutcome,
+    Refinement,
+};
+pub use regions::ChangeRegion;

@@ -1,0 +1,724 @@
+//! Directed-search matching: each frame feature is compared only with the map points whose
+//! search circle (projected pixel, radius from the pose uncertainty) contains it.
+//!
+//! Steps (see `docs/detect.md`):
+//! 1. Bucket the projected points in a pixel grid: a point goes into every cell its search
+//!    circle's bounding box touches, so a feature needs to look at one cell only, whatever the
+//!    radii (a radius larger than a cell just spans more cells).
+//! 2. For each feature, take the points of its cell whose circle contains it (`|f - p|² <= r²`),
+//!    compute squared L2 descriptor distances and keep the best two.
+//! 3. Accept the best when `d1² <= max_distance_sq` and Lowe's ratio test passes in squared
+//!    distances: `d1² < ratio² · d2²` (i.e. `d1 / d2 < ratio`). With a single candidate there
+//!    is no second distance, so only the absolute limit applies (documented choice: the search
+//!    circle already did the job a second candidate would do).
+//! 4. A map point matches at most one feature: among features whose best is the same point,
+//!    the smallest distance wins (ties: the lower feature index); the others are unmatched
+//!    with reason [`UnmatchedReason::LostConflict`].
+
+use crate::distance::{best_two, Descriptor};
+use crate::error::DetectError;
+use crate::features::FrameFeatures;
+use crate::projection::ProjectedPoint;
+
+/// Matching parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MatchConfig {
+    /// Lowe's ratio `d1 / d2` (on plain, not squared, distances) below which the best candidate
+    /// is accepted. In (0, 1]; 0.8 as ORB-SLAM and Lowe.
+    pub ratio: f32,
+    /// Absolute limit on the best squared descriptor distance (u8 units squared).
+    pub max_distance_sq: u32,
+    /// Grid cell size in pixels (> 0). Performance only: results do not depend on it.
+    pub cell_size_px: f32,
+    /// Search radii above this are clamped to it (guards the grid against absurd radii).
+    pub max_radius_px: f32,
+}
+
+/// Default Lowe ratio.
+pub const DEFAULT_RATIO: f32 = 0.8;
+/// Default absolute limit on the squared descriptor distance: 0.7 of COLMAP's descriptor norm
+/// (512 after its uint8 scaling), COLMAP's own `max_distance = 0.7` for SIFT matching.
+pub const DEFAULT_MAX_DISTANCE_SQ: u32 = 358 * 358;
+/// Default grid cell size.
+pub const DEFAULT_CELL_SIZE_PX: f32 = 16.0;
+/// Default radius clamp.
+pub const DEFAULT_MAX_RADIUS_PX: f32 = 64.0;
+
+impl Default for MatchConfig {
+    fn default() -> Self {
+        MatchConfig {
+            ratio: DEFAULT_RATIO,
+            max_distance_sq: DEFAULT_MAX_DISTANCE_SQ,
+            cell_size_px: DEFAULT_CELL_SIZE_PX,
+            max_radius_px: DEFAULT_MAX_RADIUS_PX,
+        }
+    }
+}
+
+impl MatchConfig {
+    /// Checks every field's range.
+    pub fn validate(&self) -> Result<(), DetectError> {
+        if !(self.ratio > 0.0 && self.ratio <= 1.0) {
+            return Err(DetectError::InvalidConfig {
+                field: "MatchConfig::ratio",
+                value: self.ratio.to_string(),
+                reason: "must be in (0, 1]",
+            });
+        }
+        if !(self.cell_size_px.is_finite() && self.cell_size_px >= 1.0) {
+            return Err(DetectError::InvalidConfig {
+                field: "MatchConfig::cell_size_px",
+                value: self.cell_size_px.to_string(),
+                reason: "must be finite and >= 1",
+            });
+        }
+        if !(self.max_radius_px.is_finite() && self.max_radius_px > 0.0) {
+            return Err(DetectError::InvalidConfig {
+                field: "MatchConfig::max_radius_px",
+                value: self.max_radius_px.to_string(),
+                reason: "must be finite and > 0",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// One accepted correspondence.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Match {
+    /// Index into the frame features.
+    pub feature_index: u32,
+    /// Index of the map point (into the map's arrays, not a COLMAP id).
+    pub map_index: u32,
+    /// Index into the projected list the match was made against.
+    pub projected_index: u32,
+    /// Squared descriptor distance.
+    pub distance_sq: u32,
+}
+
+/// Why a feature got no match.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum UnmatchedReason {
+    /// No projected map point's search circle contains the feature (or its position is not
+    /// finite): the map expects nothing there. The strongest sign of something new.
+    NoCandidate,
+    /// The best candidate's squared distance exceeds `max_distance_sq`.
+    DistanceTooLarge,
+    /// The ratio test failed: two candidates are about equally close (repetitive texture).
+    Ambiguous,
+    /// The feature passed both tests but another feature matched its map point more closely.
+    LostConflict,
+}
+
+/// Counters of one matching run.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct MatchStats {
+    /// Projected points placed in the grid.
+    pub points_bucketed: u32,
+    /// Grid entries (a point appears once per cell its circle touches).
+    pub grid_entries: u32,
+    /// Descriptor distances computed.
+    pub distances_computed: u64,
+    /// Features accepted by the tests with exactly one candidate (no ratio test possible).
+    pub single_candidate_matches: u32,
+}
+
+/// The outcome of matching one frame.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct MatchResult {
+    /// Accepted matches, ordered by feature index.
+    pub matches: Vec<Match>,
+    /// Features without a match, ascending.
+    pub unmatched_features: Vec<u32>,
+    /// Why each feature in `unmatched_features` is unmatched (index-aligned with it).
+    pub unmatched_reasons: Vec<UnmatchedReason>,
+    /// Expected-but-unseen map points: indices into the projected list of points no feature
+    /// matched, ascending.
+    pub unseen_points: Vec<u32>,
+    /// Counters.
+    pub stats: MatchStats,
+}
+
+/// Grid of projected points over their search circles' bounding box.
+struct Grid {
+    x0: f32,
+    y0: f32,
+    inv_cell: f32,
+    cols: usize,
+    rows: usize,
+    /// CSR offsets, `cols * rows + 1`.
+    starts: Vec<u32>,
+    /// Projected indices per cell.
+    entries: Vec<u32>,
+}
+
+/// Upper bound on grid cells (the cell size grows if the circles cover a larger area).
+const MAX_GRID_CELLS: f32 = 1_048_576.0;
+
+impl Grid {
+    fn build(projected: &[ProjectedPoint], radii: &[f32], cell_size_px: f32) -> Grid {
+        let mut x_min = f32::INFINITY;
+        let mut y_min = f32::INFINITY;
+        let mut x_max = f32::NEG_INFINITY;
+        let mut y_max = f32::NEG_INFINITY;
+        for (p, &r) in projected.iter().zip(radii) {
+            if r.is_nan() {
+                continue;
+            }
+            x_min = x_min.min(p.pixel_px[0] - r);
+            y_min = y_min.min(p.pixel_px[1] - r);
+            x_max = x_max.max(p.pixel_px[0] + r);
+            y_max = y_max.max(p.pixel_px[1] + r);
+        }
+        if x_min > x_max || y_min > y_max {
+            return Grid {
+                x0: 0.0,
+                y0: 0.0,
+                inv_cell: 1.0,
+                cols: 0,
+                rows: 0,
+                starts: vec![0],
+                entries: Vec::new(),
+            };
+        }
+        let area = (x_max - x_min).max(1.0) * (y_max - y_min).max(1.0);
+        let cell = cell_size_px.max((area / MAX_GRID_CELLS).sqrt());
+        let inv_cell = 1.0 / cell;
+        let cols = (((x_max - x_min) * inv_cell).floor() as usize + 1).max(1);
+        let rows = (((y_max - y_min) * inv_cell).floor() as usize + 1).max(1);
+        let cell_range = |lo: f32, hi: f32, origin: f32, n: usize| -> (usize, usize) {
+            let a = ((lo - origin) * inv_cell).floor().max(0.0) as usize;
+            let b = ((hi - origin) * inv_cell).floor().max(0.0) as usize;
+            (a.min(n - 1), b.min(n - 1))
+        };
+        // Counting pass, then fill (CSR).
+        let mut counts = vec![0u32; cols * rows + 1];
+        for (p, &r) in projected.iter().zip(radii) {
+            if r.is_nan() {
+                continue;
+            }
+            let (cx0, cx1) = cell_range(p.pixel_px[0] - r, p.pixel_px[0] + r, x_min, cols);
+            let (cy0, cy1) = cell_range(p.pixel_px[1] - r, p.pixel_px[1] + r, y_min, rows);
+            for cy in cy0..=cy1 {
+                for cx in cx0..=cx1 {
+                    counts[cy * cols + cx + 1] += 1;
+                }
+            }
+        }
+        for i in 1..counts.len() {
+            counts[i] += counts[i - 1];
+        }
+        let total = counts[cols * rows] as usize;
+        let mut entries = vec![0u32; total];
+        let mut fill = counts.clone();
+        for (i, (p, &r)) in projected.iter().zip(radii).enumerate() {
+            if r.is_nan() {
+                continue;
+            }
+            let (cx0, cx1) = cell_range(p.pixel_px[0] - r, p.pixel_px[0] + r, x_min, cols);
+            let (cy0, cy1) = cell_range(p.pixel_px[1] - r, p.pixel_px[1] + r, y_min, rows);
+            for cy in cy0..=cy1 {
+                for cx in cx0..=cx1 {
+                    let slot = &mut fill[cy * cols + cx];
+                    entries[*slot as usize] = i as u32;
+                    *slot += 1;
+                }
+            }
+        }
+        Grid {
+            x0: x_min,
+            y0: y_min,
+            inv_cell,
+            cols,
+            rows,
+            starts: counts,
+            entries,
+        }
+    }
+
+    /// Projected indices bucketed in the cell containing (x, y); empty outside the grid.
+    fn cell(&self, x: f32, y: f32) -> &[u32] {
+        if !(x.is_finite() && y.is_finite()) || self.cols == 0 {
+            return &[];
+        }
+        let fx = ((x - self.x0) * self.inv_cell).floor();
+        let fy = ((y - self.y0) * self.inv_cell).floor();
+        if fx < 0.0 || fy < 0.0 || fx >= self.cols as f32 || fy >= self.rows as f32 {
+            return &[];
+        }
+        let c = fy as usize * self.cols + fx as usize;
+        match (self.starts.get(c), self.starts.get(c + 1)) {
+            (Some(&a), Some(&b)) => self.entries.get(a as usize..b as usize).unwrap_or(&[]),
+            _ => &[],
+        }
+    }
+}
+
+/// Sanitised search radius of a projected point: clamped to `max_radius_px`, NaN (= skip the
+/// point) if its pixel, or radius is not finite or the radius is negative.
+fn effective_radius(p: &ProjectedPoint, max_radius_px: f32) -> f32 {
+    if p.pixel_px[0].is_finite() && p.pixel_px[1].is_finite() && p.radius_px >= 0.0 {
+        // `min` also maps +inf to the clamp.
+        p.radius_px.min(max_radius_px)
+    } else {
+        f32::NAN
+    }
+}
+
+/// Matches frame features against projected map points by directed search.
+///
+/// `map_descriptors` is indexed by `ProjectedPoint::map_index` (normally `Map::descriptors()`).
+/// Errors: invalid config, features not index-aligned, a map index out of range, or two
+/// projected points naming the same map point. Projected points with a non-finite pixel or
+/// radius are never matched (they end up in `unseen_points`); features with a non-finite
+/// position are unmatched with [`UnmatchedReason::NoCandidate`].
+pub fn directed_match(
+    projected: &[ProjectedPoint],
+    map_descriptors: &[Descriptor],
+    features: &FrameFeatures,
+    cfg: &MatchConfig,
+) -> Result<MatchResult, DetectError> {
+    cfg.validate()?;
+    features.validate()?;
+    if u32::try_from(projected.len()).is_err() {
+        return Err(DetectError::TooMany {
+            what: "projected points",
+            count: projected.len(),
+        });
+    }
+    // Validate map indices and their uniqueness (one bit per map point).
+    let mut seen = vec![0u64; map_descriptors.len().div_ceil(64)];
+    let mut first_of = |idx: u32, pi: usize| -> Result<(), DetectError> {
+        let i = idx as usize;
+        if i >= map_descriptors.len() {
+            return Err(DetectError::MapIndexOutOfRange {
+                projected_index: pi,
+                map_index: idx,
+                map_len: map_descriptors.len(),
+            });
+        }
+        let (w, b) = (i / 64, 1u64 << (i % 64));
+        if seen[w] & b != 0 {
+            let first = projected
+                .iter()
+                .position(|p| p.map_index == idx)
+                .unwrap_or(0);
+            return Err(DetectError::DuplicateMapIndex {
+                map_index: idx,
+                first,
+                second: pi,
+            });
+        }
+        seen[w] |= b;
+        Ok(())
+    };
+    for (pi, p) in projected.iter().enumerate() {
+        first_of(p.map_index, pi)?;
+    }
+
+    let radii: Vec<f32> = projected
+        .iter()
+        .map(|p| effective_radius(p, cfg.max_radius_px))
+        .collect();
+    let grid = Grid::build(projected, &radii, cfg.cell_size_px);
+    let mut stats = MatchStats {
+        points_bucketed: radii.iter().filter(|r| !r.is_nan()).count() as u32,
+        grid_entries: grid.entries.len() as u32,
+        ..MatchStats::default()
+    };
+
+    let ratio_sq = f64::from(cfg.ratio) * f64::from(cfg.ratio);
+    // Per feature: Ok((projected index, distance, single candidate)) or the reason it failed.
+    let mut candidate: Vec<Result<(u32, u32, bool), UnmatchedReason>> =
+        Vec::with_capacity(features.len());
+    let mut in_circle: Vec<u32> = Vec::new();
+    let mut map_idx: Vec<u32> = Vec::new();
+    for (kp, desc) in features.keypoints.iter().zip(&features.descriptors) {
+        in_circle.clear();
+        map_idx.clear();
+        for &pi in grid.cell(kp.x_px, kp.y_px) {
+            let (Some(p), Some(&r)) = (projected.get(pi as usize), radii.get(pi as usize)) else {
+                continue;
+            };
+            let dx = kp.x_px - p.pixel_px[0];
+            let dy = kp.y_px - p.pixel_px[1];
+            if dx * dx + dy * dy <= r * r {
+                in_circle.push(pi);
+                map_idx.push(p.map_index);
+            }
+        }
+        if in_circle.is_empty() {
+            candidate.push(Err(UnmatchedReason::NoCandidate));
+            continue;
+        }
+        let b2 = best_two(desc, map_descriptors, &map_idx);
+        stats.distances_computed += u64::from(b2.candidates);
+        let Some(pos) = b2.best else {
+            candidate.push(Err(UnmatchedReason::NoCandidate));
+            continue;
+        };
+        let single = b2.candidates == 1;
+        if b2.best_distance_sq > cfg.max_distance_sq {
+            candidate.push(Err(UnmatchedReason::DistanceTooLarge));
+        } else if !single
+            && (f64::from(b2.best_distance_sq) >= ratio_sq * f64::from(b2.second_distance_sq))
+        {
+            candidate.push(Err(UnmatchedReason::Ambiguous));
+        } else {
+            let pi = in_circle.get(pos as usize).copied().unwrap_or(u32::MAX);
+            candidate.push(Ok((pi, b2.best_distance_sq, single)));
+        }
+    }
+
+    // Conflicts: per projected point, the (distance, feature) minimum owns it.
+    let mut owner = vec![(u32::MAX, u32::MAX); projected.len()];
+    for (fi, c) in candidate.iter().enumerate() {
+        if let Ok((pi, d, _)) = *c {
+            if let Some(o) = owner.get_mut(pi as usize) {
+                if (d, fi as u32) < *o {
+                    *o = (d, fi as u32);
+                }
+            }
+        }
+    }
+    let mut result = MatchResult::default();
+    for (fi, c) in candidate.iter().enumerate() {
+        let fi = fi as u32;
+        match *c {
+            Ok((pi, d, single)) => {
+                let owned = owner.get(pi as usize).is_some_and(|o| o.1 == fi);
+                if owned {
+                    if single {
+                        stats.single_candidate_matches += 1;
+                    }
+                    result.matches.push(Match {
+                        feature_index: fi,
+                        map_index: projected.get(pi as usize).map_or(u32::MAX, |p| p.map_index),
+                        projected_index: pi,
+                        distance_sq: d,
+                    });
+                } else {
+                    result.unmatched_features.push(fi);
+                    result.unmatched_reasons.push(UnmatchedReason::LostConflict);
+                }
+            }
+            Err(reason) => {
+                result.unmatched_features.push(fi);
+                result.unmatched_reasons.push(reason);
+            }
+        }
+    }
+    result.unseen_points = owner
+        .iter()
+        .enumerate()
+        .filter(|(_, o)| o.1 == u32::MAX)
+        .map(|(pi, _)| pi as u32)
+        .collect();
+    result.stats = stats;
+    Ok(result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::Keypoint;
+
+    fn kp(x: f32, y: f32) -> Keypoint {
+        Keypoint {
+            x_px: x,
+            y_px: y,
+            scale_px: 2.0,
+            orientation_rad: 0.0,
+        }
+    }
+
+    fn pp(map_index: u32, x: f32, y: f32, r: f32) -> ProjectedPoint {
+        ProjectedPoint {
+            map_index,
+            pixel_px: [x, y],
+            depth_m: 5.0,
+            radius_px: r,
+        }
+    }
+
+    /// A descriptor at squared distance `d2` from the all-zero descriptor, spread over bytes.
+    fn desc_at(d2: u32) -> Descriptor {
+        // Put `v` into as many bytes as needed; exact only for values built from squares.
+        let mut d = [0u8; 128];
+        let mut rest = d2;
+        for b in d.iter_mut() {
+            let v = (f64::from(rest).sqrt().floor() as u32).min(255);
+            *b = v as u8;
+            rest -= v * v;
+            if rest == 0 {
+                break;
+            }
+        }
+        assert_eq!(rest, 0, "cannot represent {d2}");
+        d
+    }
+
+    fn features(points: &[(f32, f32)], descs: &[Descriptor]) -> FrameFeatures {
+        FrameFeatures {
+            keypoints: points.iter().map(|&(x, y)| kp(x, y)).collect(),
+            descriptors: descs.to_vec(),
+        }
+    }
+
+    fn cfg() -> MatchConfig {
+        MatchConfig {
+            max_distance_sq: 1_000_000,
+            ..MatchConfig::default()
+        }
+    }
+
+    #[test]
+    fn ratio_test_is_on_distances_not_squares_and_strict() {
+        // d1 = 81, d2 = 100: d1/d2 = 0.81 >= 0.8 -> ambiguous; d1 = 79 passes.
+        let q = [0u8; 128];
+        let map = vec![desc_at(81 * 81), desc_at(100 * 100), desc_at(79 * 79)];
+        let proj = [pp(0, 10.0, 10.0, 5.0), pp(1, 11.0, 10.0, 5.0)];
+        let f = features(&[(10.0, 10.0)], &[q]);
+        let r = directed_match(&proj, &map, &f, &cfg()).expect("valid");
+        assert!(r.matches.is_empty());
+        assert_eq!(r.unmatched_reasons, vec![UnmatchedReason::Ambiguous]);
+
+        let proj = [pp(2, 10.0, 10.0, 5.0), pp(1, 11.0, 10.0, 5.0)];
+        let r = directed_match(&proj, &map, &f, &cfg()).expect("valid");
+        assert_eq!(r.matches.len(), 1);
+        assert_eq!(r.matches[0].map_index, 2);
+        assert_eq!(r.matches[0].distance_sq, 79 * 79);
+        assert_eq!(r.unseen_points, vec![1]);
+        // Squared distances against the unsquared ratio (7225 < 0.8 * 10000) would accept
+        // d1 = 85; the correct test rejects it (0.85 > 0.8). The thesis' backwards test
+        // (d2 < ratio * d1) would accept nothing ever.
+        let map2 = vec![desc_at(85 * 85), desc_at(100 * 100)];
+        let proj = [pp(0, 10.0, 10.0, 5.0), pp(1, 11.0, 10.0, 5.0)];
+        let r = directed_match(&proj, &map2, &f, &cfg()).expect("valid");
+        assert!(r.matches.is_empty(), "0.85 > 0.8 must fail");
+        // Strict inequality, checked at a ratio exact in binary: d1/d2 = 0.5 is not < 0.5.
+        let map3 = vec![desc_at(50 * 50), desc_at(100 * 100), desc_at(49 * 49)];
+        let c = MatchConfig {
+            ratio: 0.5,
+            ..cfg()
+        };
+        let r = directed_match(&proj, &map3, &f, &c).expect("valid");
+        assert_eq!(r.unmatched_reasons, vec![UnmatchedReason::Ambiguous]);
+        let proj = [pp(2, 10.0, 10.0, 5.0), pp(1, 11.0, 10.0, 5.0)];
+        let r = directed_match(&proj, &map3, &f, &c).expect("valid");
+        assert_eq!(r.matches.len(), 1, "0.49 < 0.5");
+    }
+
+    #[test]
+    fn single_candidate_uses_absolute_limit_only() {
+        let q = [0u8; 128];
+        let map = vec![desc_at(200 * 200)];
+        let proj = [pp(0, 50.0, 50.0, 3.0)];
+        let f = features(&[(51.0, 51.0)], &[q]);
+        let mut c = cfg();
+        c.max_distance_sq = 200 * 200;
+        let r = directed_match(&proj, &map, &f, &c).expect("valid");
+        assert_eq!(r.matches.len(), 1);
+        assert_eq!(r.stats.single_candidate_matches, 1);
+        c.max_distance_sq = 200 * 200 - 1;
+        let r = directed_match(&proj, &map, &f, &c).expect("valid");
+        assert_eq!(r.unmatched_reasons, vec![UnmatchedReason::DistanceTooLarge]);
+        assert_eq!(r.unseen_points, vec![0]);
+    }
+
+    #[test]
+    fn circle_containment_is_exact_not_cell_based() {
+        let q = [0u8; 128];
+        let map = vec![desc_at(4)];
+        let proj = [pp(0, 100.0, 100.0, 5.0)];
+        // (104, 103) is at distance exactly 5: inside; (104, 103.5) is outside but same cell.
+        let f = features(&[(104.0, 103.0), (104.0, 103.5)], &[q, q]);
+        let r = directed_match(&proj, &map, &f, &cfg()).expect("valid");
+        assert_eq!(r.matches.len(), 1);
+        assert_eq!(r.matches[0].feature_index, 0);
+        assert_eq!(r.unmatched_reasons, vec![UnmatchedReason::NoCandidate]);
+    }
+
+    #[test]
+    fn conflicts_go_to_the_closest_feature_then_lowest_index() {
+        let map = vec![desc_at(0)];
+        let proj = [pp(0, 20.0, 20.0, 10.0)];
+        let f = features(
+            &[(20.0, 20.0), (21.0, 20.0), (22.0, 20.0)],
+            &[desc_at(9), desc_at(4), desc_at(4)],
+        );
+        let r = directed_match(&proj, &map, &f, &cfg()).expect("valid");
+        assert_eq!(r.matches.len(), 1);
+        assert_eq!(
+            r.matches[0].feature_index, 1,
+            "distance 4 beats 9; tie -> lower index"
+        );
+        assert_eq!(r.unmatched_features, vec![0, 2]);
+        assert_eq!(
+            r.unmatched_reasons,
+            vec![UnmatchedReason::LostConflict, UnmatchedReason::LostConflict]
+        );
+        assert!(r.unseen_points.is_empty());
+    }
+
+    #[test]
+    fn radius_larger_than_cell_and_points_at_borders() {
+        // Radius 50 with 16 px cells: the circle spans many cells, features anywhere inside find it.
+        let map = vec![desc_at(1), desc_at(1), desc_at(1)];
+        let proj = [
+            pp(0, 0.0, 0.0, 50.0),
+            pp(1, 1279.9, 719.9, 3.0),
+            pp(2, 640.0, 0.5, 0.0),
+        ];
+        let q = [0u8; 128];
+        let f = features(
+            &[
+                (35.0, 35.0),    // dist 49.5 from (0,0): inside
+                (36.0, 36.0),    // 50.9: outside
+                (1280.0, 720.0), // corner beyond the last pixel, 0.14 px from point 1
+                (640.0, 0.5),    // radius 0 at exact position
+                (-1.0e9, 5.0),   // far outside the grid
+                (f32::NAN, 3.0),
+            ],
+            &[q; 6],
+        );
+        let mut c = cfg();
+        c.cell_size_px = 16.0;
+        let r = directed_match(&proj, &map, &f, &c).expect("valid");
+        let matched: Vec<(u32, u32)> = r
+            .matches
+            .iter()
+            .map(|m| (m.feature_index, m.map_index))
+            .collect();
+        assert_eq!(matched, vec![(0, 0), (2, 1), (3, 2)]);
+        assert_eq!(r.unmatched_features, vec![1, 4, 5]);
+        assert!(r
+            .unmatched_reasons
+            .iter()
+            .all(|&x| x == UnmatchedReason::NoCandidate));
+        assert!(r.stats.grid_entries >= 49, "radius 50 spans >= 7x7 cells");
+    }
+
+    #[test]
+    fn results_do_not_depend_on_cell_size() {
+        // Pseudo-random scene; compare cell sizes 1, 7, 16, 100.
+        let mut s = 12345u64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        let n_map = 400;
+        let map: Vec<Descriptor> = (0..n_map)
+            .map(|_| std::array::from_fn(|_| (next() % 64) as u8))
+            .collect();
+        let proj: Vec<ProjectedPoint> = (0..n_map as u32)
+            .map(|i| {
+                pp(
+                    i,
+                    (next() % 20000) as f32 / 100.0,
+                    (next() % 15000) as f32 / 100.0,
+                    (next() % 3000) as f32 / 100.0,
+                )
+            })
+            .collect();
+        // Half the features are noisy copies of a map point near it, half are random.
+        let mut f = FrameFeatures::default();
+        for i in 0..300 {
+            if i % 2 == 0 {
+                let p = proj[(next() % n_map as u64) as usize];
+                let src = map[p.map_index as usize];
+                f.keypoints
+                    .push(kp(p.pixel_px[0] + 1.0, p.pixel_px[1] - 1.0));
+                f.descriptors
+                    .push(std::array::from_fn(|k| src[k] ^ (next() % 4) as u8));
+            } else {
+                f.keypoints.push(kp(
+                    (next() % 20000) as f32 / 100.0,
+                    (next() % 15000) as f32 / 100.0,
+                ));
+                f.descriptors
+                    .push(std::array::from_fn(|_| (next() % 64) as u8));
+            }
+        }
+        let base = directed_match(
+            &proj,
+            &map,
+            &f,
+            &MatchConfig {
+                cell_size_px: 16.0,
+                ..cfg()
+            },
+        )
+        .expect("valid");
+        assert!(base.matches.len() > 5, "the scene must produce matches");
+        for cell in [1.0, 7.0, 100.0] {
+            let r = directed_match(
+                &proj,
+                &map,
+                &f,
+                &MatchConfig {
+                    cell_size_px: cell,
+                    ..cfg()
+                },
+            )
+            .expect("valid");
+            assert_eq!(r.matches, base.matches, "cell {cell}");
+            assert_eq!(r.unmatched_reasons, base.unmatched_reasons, "cell {cell}");
+            assert_eq!(r.stats.distances_computed, base.stats.distances_computed);
+        }
+        // Brute force: every feature against every point whose circle contains it.
+        let mut brute = 0u64;
+        for k in &f.keypoints {
+            for p in &proj {
+                let d2 = (k.x_px - p.pixel_px[0]).powi(2) + (k.y_px - p.pixel_px[1]).powi(2);
+                if d2 <= p.radius_px * p.radius_px {
+                    brute += 1;
+                }
+            }
+        }
+        assert_eq!(base.stats.distances_computed, brute);
+    }
+
+    #[test]
+    fn bad_inputs_are_errors_not_panics() {
+        let map = vec![[0u8; 128]];
+        let f = features(&[(1.0, 1.0)], &[[0u8; 128]]);
+        assert!(matches!(
+            directed_match(&[pp(3, 0.0, 0.0, 1.0)], &map, &f, &cfg()),
+            Err(DetectError::MapIndexOutOfRange { map_index: 3, .. })
+        ));
+        assert!(matches!(
+            directed_match(
+                &[pp(0, 0.0, 0.0, 1.0), pp(0, 1.0, 0.0, 1.0)],
+                &map,
+                &f,
+                &cfg()
+            ),
+            Err(DetectError::DuplicateMapIndex {
+                first: 0,
+                second: 1,
+                ..
+            })
+        ));
+        let bad = FrameFeatures {
+            keypoints: vec![kp(0.0, 0.0)],
+            descriptors: vec![],
+        };
+        assert!(matches!(
+            directed_match(&[], &map, &bad, &cfg()),
+            Err(DetectError::FeatureCountMismatch { .. })
+        ));
+        for ratio in [0.0, 1.5, f32::NAN] {
+            assert!(directed_match(&[], &map, &f, &MatchConfig { ratio, ..cfg() }).is_err());
+        }
+        // Non-finite projected points are skipped, counted unseen.
+        let r = directed_match(&[pp(0, f32::NAN, 0.0, 1.0)], &map, &f, &cfg()).expect("valid");
+        assert!(r.matches.is_empty());
+        assert_eq!(r.unseen_points, vec![0]);
+        // Infinite radius is clamped, not a grid explosion.
+        let r = directed_match(&[pp(0, 1.0, 1.0, f32::INFINITY)], &map, &f, &cfg()).expect("ok");
+        assert_eq!(r.matches.len(), 1);
+    }
+}

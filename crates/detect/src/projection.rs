@@ -1,0 +1,247 @@
+//! Projection of the map into a frame (the "virtual photo") with per-point search radii.
+//!
+//! The search radius comes from the pose uncertainty, propagated to each point's pixel through
+//! the projection Jacobian (`docs/detect.md` derives it):
+//!
+//! * Pose perturbation, in the camera frame: `p_cam' = Exp(ω) p_cam + δt`, parameters
+//!   `ξ = (δt, ω)` with a 6x6 covariance [`PoseCovariance`]. From a [`PoseUncertainty`]
+//!   (camera-centre σ per ENU axis, isotropic attitude σ): `δt = -R_cam_from_world δC`, so
+//!   `Σ_δt = R diag(σ²) Rᵀ`, and `Σ_ω = σ_att² I` (isotropic, hence the same in any frame).
+//! * `∂p_cam/∂ξ = [I₃ | -[p_cam]×]`, `∂pixel/∂p_cam = J` (camera model, 2x3), so
+//!   `Σ_pixel = J [I | -[p]×] Σ_ξ [I | -[p]×]ᵀ Jᵀ + σ_kp² I₂` (σ_kp: keypoint localisation noise).
+//! * `radius = k · sqrt(λ_max(Σ_pixel))` (k = 3 by default: a 2D Gaussian lies inside the
+//!   circle of 3 σ_max with probability >= 98.9 %), floored by `min_radius_px`, clamped by
+//!   `max_radius_px`.
+
+use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Rotation3, Vector3};
+
+use crate::error::DetectError;
+
+/// A map point as the frame should see it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProjectedPoint {
+    /// Index of the map point (into the map's arrays).
+    pub map_index: u32,
+    /// Expected pixel position (COLMAP convention).
+    pub pixel_px: [f32; 2],
+    /// Depth along the optical axis (camera z), metres.
+    pub depth_m: f32,
+    /// Search radius around `pixel_px`, pixels.
+    pub radius_px: f32,
+}
+
+/// Pose uncertainty as a navigation system reports it (CDGNSS + attitude filter).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseUncertainty {
+    /// 1-σ of the camera centre per ENU axis, metres.
+    pub sigma_position_enu_m: [f64; 3],
+    /// 1-σ of the attitude per axis (isotropic), radians.
+    pub sigma_attitude_rad: f64,
+}
+
+impl PoseUncertainty {
+    /// The fixture's CDGNSS-like error: 2 cm per ENU axis, 0.2° per axis.
+    pub const CDGNSS: PoseUncertainty = PoseUncertainty {
+        sigma_position_enu_m: [0.02, 0.02, 0.02],
+        sigma_attitude_rad: 0.2 * std::f64::consts::PI / 180.0,
+    };
+}
+
+/// Full 6x6 covariance of a pose perturbation `ξ = (δt, ω)` in the camera frame:
+/// `p_cam' = Exp(ω) p_cam + δt` (metres, radians). Rows/cols 0..3 are δt, 3..6 are ω.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseCovariance {
+    /// The covariance matrix (symmetric positive semi-definite).
+    pub cov: Matrix6<f64>,
+}
+
+impl PoseCovariance {
+    /// Converts a navigation uncertainty, given the rotation camera <- world of the pose.
+    pub fn from_uncertainty(
+        unc: &PoseUncertainty,
+        rot_cam_from_world: &Rotation3<f64>,
+    ) -> Result<PoseCovariance, DetectError> {
+        let s = unc.sigma_position_enu_m;
+        if !(s.iter().all(|v| v.is_finite() && *v >= 0.0)
+            && unc.sigma_attitude_rad.is_finite()
+            && unc.sigma_attitude_rad >= 0.0)
+        {
+            return Err(DetectError::InvalidConfig {
+                field: "PoseUncertainty",
+                value: format!("{unc:?}"),
+                reason: "sigmas must be finite and >= 0",
+            });
+        }
+        let r = rot_cam_from_world.matrix();
+        let sigma_c = Matrix3::from_diagonal(&Vector3::new(s[0] * s[0], s[1] * s[1], s[2] * s[2]));
+        let sigma_t = r * sigma_c * r.transpose();
+        let mut cov = Matrix6::zeros();
+        cov.fixed_view_mut::<3, 3>(0, 0).copy_from(&sigma_t);
+        let va = unc.sigma_attitude_rad * unc.sigma_attitude_rad;
+        cov.fixed_view_mut::<3, 3>(3, 3)
+            .copy_from(&(Matrix3::identity() * va));
+        Ok(PoseCovariance { cov })
+    }
+}
+
+/// `[v]×`, the cross-product matrix.
+pub(crate) fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
+    Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
+}
+
+/// 2x2 pixel covariance of a point at `point_in_cam` (camera frame, metres) whose projection
+/// Jacobian is `j_pixel_from_cam`, under pose covariance `cov`, plus keypoint noise.
+pub fn pixel_covariance(
+    point_in_cam: &Vector3<f64>,
+    j_pixel_from_cam: &Matrix2x3<f64>,
+    cov: &PoseCovariance,
+    keypoint_sigma_px: f64,
+) -> Matrix2<f64> {
+    let mut a = Matrix3x6::zeros();
+    a.fixed_view_mut::<3, 3>(0, 0)
+        .copy_from(&Matrix3::identity());
+    a.fixed_view_mut::<3, 3>(0, 3)
+        .copy_from(&(-skew(point_in_cam)));
+    let j = j_pixel_from_cam * a; // 2x6: d pixel / d ξ
+    j * cov.cov * j.transpose() + Matrix2::identity() * (keypoint_sigma_px * keypoint_sigma_px)
+}
+
+/// Largest eigenvalue of a symmetric 2x2 matrix (>= 0 for a PSD input; clamped at 0).
+pub fn largest_eigenvalue_sym2(m: &Matrix2<f64>) -> f64 {
+    let a = m[(0, 0)];
+    let d = m[(1, 1)];
+    let b = 0.5 * (m[(0, 1)] + m[(1, 0)]);
+    let half_tr = 0.5 * (a + d);
+    let half_diff = 0.5 * (a - d);
+    (half_tr + (half_diff * half_diff + b * b).sqrt()).max(0.0)
+}
+
+/// How the search radius of a projected point is chosen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum RadiusMode {
+    /// The same radius for every point (the thesis' fixed small circle), pixels.
+    Fixed {
+        /// Radius, pixels.
+        radius_px: f32,
+    },
+    /// `sigma_factor · sqrt(λ_max(Σ_pixel))`, floored and clamped.
+    FromCovariance {
+        /// Multiple of the largest pixel σ (3 by default).
+        sigma_factor: f64,
+        /// Floor, pixels.
+        min_radius_px: f64,
+        /// Clamp, pixels.
+        max_radius_px: f64,
+        /// Keypoint localisation noise added in quadrature, pixels (1-σ).
+        keypoint_sigma_px: f64,
+    },
+}
+
+/// Default radius rule: 3 σ, floored at 4 px (the fixture generator's true-pose radius),
+/// clamped at 48 px, 1 px keypoint noise.
+pub const DEFAULT_RADIUS: RadiusMode = RadiusMode::FromCovariance {
+    sigma_factor: 3.0,
+    min_radius_px: 4.0,
+    max_radius_px: 48.0,
+    keypoint_sigma_px: 1.0,
+};
+
+impl RadiusMode {
+    /// Radius for a pixel covariance (ignored in fixed mode).
+    pub fn radius_px(&self, pixel_cov: impl FnOnce() -> Matrix2<f64>) -> f32 {
+        match *self {
+            RadiusMode::Fixed { radius_px } => radius_px,
+            RadiusMode::FromCovariance {
+                sigma_factor,
+                min_radius_px,
+                max_radius_px,
+                ..
+            } => {
+                let r = sigma_factor * largest_eigenvalue_sym2(&pixel_cov()).sqrt();
+                // NaN compares false: fall back to the clamp, a safe, wide circle.
+                let r = if r.is_finite() { r } else { max_radius_px };
+                r.clamp(min_radius_px, max_radius_px) as f32
+            }
+        }
+    }
+
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<(), DetectError> {
+        let bad = |field, value: f64, reason| DetectError::InvalidConfig {
+            field,
+            value: value.to_string(),
+            reason,
+        };
+        match *self {
+            RadiusMode::Fixed { radius_px } => {
+                if !(radius_px.is_finite() && radius_px >= 0.0) {
+                    return Err(bad(
+                        "RadiusMode::Fixed::radius_px",
+                        f64::from(radius_px),
+                        "must be finite and >= 0",
+                    ));
+                }
+            }
+            RadiusMode::FromCovariance {
+                sigma_factor,
+                min_radius_px,
+                max_radius_px,
+                keypoint_sigma_px,
+            } => {
+                if !(sigma_factor.is_finite() && sigma_factor > 0.0) {
+                    return Err(bad("RadiusMode::sigma_factor", sigma_factor, "must be > 0"));
+                }
+                if !(min_radius_px.is_finite() && min_radius_px >= 0.0) {
+                    return Err(bad(
+                        "RadiusMode::min_radius_px",
+                        min_radius_px,
+                        "must be >= 0",
+                    ));
+                }
+                if !(max_radius_px.is_finite() && max_radius_px >= min_radius_px) {
+                    return Err(bad(
+                        "RadiusMode::max_radius_px",
+                        max_radius_px,
+                        "must be finite and >= min_radius_px",
+                    ));
+                }
+                if !(keypoint_sigma_px.is_finite() && keypoint_sigma_px >= 0.0) {
+                    return Err(bad(
+                        "RadiusMode::keypoint_sigma_px",
+                        keypoint_sigma_px,
+                        "must be >= 0",
+                    ));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Keypoint noise added in quadrature (0 in fixed mode).
+    pub fn keypoint_sigma_px(&self) -> f64 {
+        match *self {
+            RadiusMode::Fixed { .. } => 0.0,
+            RadiusMode::FromCovariance {
+                keypoint_sigma_px, ..
+            } => keypoint_sigma_px,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn eigenvalue_matches_closed_forms() {
+        let m = Matrix2::new(4.0, 0.0, 0.0, 9.0);
+        assert!((largest_eigenvalue_sym2(&m) - 9.0).abs() < 1e-12);
+        // [[2,1],[1,2]] has eigenvalues 1 and 3.
+        let m = Matrix2::new(2.0, 1.0, 1.0, 2.0);
+        assert!((largest_eigenvalue_sym2(&m) - 3.0).abs() < 1e-12);
+        let m = Matrix2::new(5.0, -2.0, -2.0, 1.0);
+        let e = m.symmetric_eigen();
+        let want = e.eigenvalues.max();
+        assert!((largest_eigenvalue_sym2(&m) - want).abs() < 1e-12);
+    }
+}
