@@ -146,3 +146,49 @@ impl<B, A> Pose<B, A> {
         -(self.rotation.inverse() * self.translation)
     }
 }
+
+impl Pose<World, Body> {
+    /// Vehicle pose in the world (ENU) frame from telemetry: body position in ENU metres and
+    /// the PX4 attitude `q_ned_from_body` (body FRD -> NED, as `ATTITUDE_QUATERNION` sends it).
+    /// `R_world_from_body = R_enu_from_ned * R_ned_from_body`.
+    pub fn world_from_body(
+        body_position_enu_m: &Vector3<f64>,
+        q_ned_from_body: &UnitQuaternion<f64>,
+    ) -> Self {
+        Pose::new(
+            crate::rotation::quat_enu_from_ned() * q_ned_from_body,
+            *body_position_enu_m,
+        )
+    }
+}
+
+/// A fixed camera mount on the vehicle (`rig.toml`): `v_body = R_body_from_camera v_camera`,
+/// camera optical centre at `lever_arm_body_m` in body FRD coordinates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraMount {
+    /// Rotation camera -> body (`R_body_camera`; its columns are the camera axes in body
+    /// coordinates).
+    pub rot_body_from_camera: UnitQuaternion<f64>,
+    /// Camera optical centre in body FRD coordinates, metres.
+    pub lever_arm_body_m: Vector3<f64>,
+}
+
+impl CameraMount {
+    /// The mount as a transform `Body <- Camera`.
+    pub fn body_from_camera(&self) -> Pose<Body, Camera> {
+        Pose::new(self.rot_body_from_camera, self.lever_arm_body_m)
+    }
+
+    /// Camera pose in the world from the vehicle pose:
+    /// `R_enu_camera = R_enu_ned R_ned_body R_body_camera`,
+    /// `C_enu = p_body_enu + R_enu_ned R_ned_body lever_arm`.
+    pub fn world_from_camera(&self, world_from_body: &Pose<World, Body>) -> Pose<World, Camera> {
+        world_from_body.compose(&self.body_from_camera())
+    }
+
+    /// COLMAP-style `cam_from_world` from the vehicle pose (inverse of
+    /// [`CameraMount::world_from_camera`]).
+    pub fn cam_from_world(&self, world_from_body: &Pose<World, Body>) -> Pose<Camera, World> {
+        self.world_from_camera(world_from_body).inverse()
+    }
+}
