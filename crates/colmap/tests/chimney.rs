@@ -1,5 +1,6 @@
 //! Tests on the real COLMAP 3.8 chimney model in `../shared/fixtures/chimney` (see its README).
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+// Literals are copied verbatim from the TXT files (17 significant digits), hence excessive_precision.
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::excessive_precision)]
 
 use std::path::{Path, PathBuf};
 
