@@ -36,11 +36,10 @@ struct Image {
     points2d: Vec<Vector2<f64>>,
 }
 
-fn parse_model() -> (
-    Camera,
-    HashMap<u32, Image>,
-    Vec<(Vector3<f64>, Vec<(u32, usize)>)>,
-) {
+/// A 3D point and its track (image id, point2D index).
+type TrackedPoint = (Vector3<f64>, Vec<(u32, usize)>);
+
+fn parse_model() -> (Camera, HashMap<u32, Image>, Vec<TrackedPoint>) {
     let cameras = read("map/sparse_txt/cameras.txt");
     let line = data_lines(&cameras)
         .next()
