@@ -260,8 +260,12 @@ enum Lens {
 const FOV_EPSILON: f64 = 1e-4;
 /// Largest Newton iteration count in unprojection (COLMAP uses 100 too).
 const MAX_UNDISTORT_ITERATIONS: usize = 100;
-/// Newton stops when the squared step (normalised units) falls below this.
-const UNDISTORT_STEP_SQ_TOL: f64 = 1e-30;
+/// Newton stops when the squared step (normalised units) falls below this (the error after a
+/// step of 1e-12 is ~1e-24 with quadratic convergence).
+const UNDISTORT_STEP_SQ_TOL: f64 = 1e-24;
+/// Newton stops when the residual (normalised units; 1e-15 is 1e-12 px at f = 1000 px) is below
+/// this.
+const UNDISTORT_RESIDUAL_TOL: f64 = 1e-15;
 /// An unprojected ray is accepted only if it re-projects to the input pixel within this.
 const UNPROJECT_RESIDUAL_TOL_PX: f64 = 1e-6;
 
@@ -457,14 +461,21 @@ impl Camera {
         let (u, v) = normalize(point_in_cam, self.max_radius)?;
         let (ud, vd, j_dist) = distort_with_jacobian(&self.lens, u, v);
         let px = Vector2::new(self.fx * ud + self.cx, self.fy * vd + self.cy);
+        // diag(fx, fy) * J_dist * d(u, v)/d(x, y, z), with
+        // d(u, v)/d(x, y, z) = [[1/z, 0, -u/z], [0, 1/z, -v/z]], multiplied out.
         let inv_z = 1.0 / point_in_cam.z;
-        #[rustfmt::skip]
-        let j_norm = Matrix2x3::new(
-            inv_z, 0.0,   -u * inv_z,
-            0.0,   inv_z, -v * inv_z,
+        let (a, b) = (self.fx * inv_z, self.fy * inv_z);
+        let (j00, j01, j10, j11) = (
+            j_dist[(0, 0)],
+            j_dist[(0, 1)],
+            j_dist[(1, 0)],
+            j_dist[(1, 1)],
         );
-        let j_focal = Matrix2::new(self.fx, 0.0, 0.0, self.fy);
-        let jac = j_focal * j_dist * j_norm;
+        #[rustfmt::skip]
+        let jac = Matrix2x3::new(
+            a * j00, a * j01, -a * (j00 * u + j01 * v),
+            b * j10, b * j11, -b * (j10 * u + j11 * v),
+        );
         (px.iter().chain(jac.iter()).all(|c| c.is_finite())).then_some((px, jac))
     }
 
@@ -495,7 +506,7 @@ impl Camera {
             } => {
                 // COLMAP: undistort in the equidistant plane, then theta -> tan(theta).
                 let (uu, vv) = newton_undistort_thin_prism(&k, p1, p2, sx1, sy1, ud, vd, ud, vd)?;
-                let theta = uu.hypot(vv);
+                let theta = (uu * uu + vv * vv).sqrt();
                 if theta >= std::f64::consts::FRAC_PI_2 {
                     return None;
                 }
@@ -508,12 +519,15 @@ impl Camera {
                 }
             }
         };
-        if !(u.is_finite() && v.is_finite()) || u.hypot(v) > self.max_radius * (1.0 + 1e-9) {
+        if !(u.is_finite() && v.is_finite())
+            || (u * u + v * v).sqrt() > self.max_radius * (1.0 + 1e-9)
+        {
             return None;
         }
         // Accept only a true inverse of `project`.
         let (ud2, vd2) = distort_value(&self.lens, u, v);
-        let err_px = (self.fx * (ud2 - ud)).hypot(self.fy * (vd2 - vd));
+        let (ex, ey) = (self.fx * (ud2 - ud), self.fy * (vd2 - vd));
+        let err_px = (ex * ex + ey * ey).sqrt();
         (err_px <= UNPROJECT_RESIDUAL_TOL_PX).then(|| Vector3::new(u, v, 1.0))
     }
 }
@@ -697,7 +711,11 @@ fn equidistant<const JAC: bool>(u: f64, v: f64) -> (f64, f64, Matrix2<f64>) {
 fn fov_factor(omega: f64, r2: f64) -> (f64, f64) {
     let omega2 = omega * omega;
     if omega2 < FOV_EPSILON {
-        // COLMAP 3.8's Taylor branch (as written there).
+        // COLMAP's Taylor branch, reproduced as written there (3.8 and later): its omega^2
+        // terms carry the signs of the *undistortion* expansion (the true expansion of
+        // atan(2 r tan(omega/2)) / (r omega) is 1 + omega^2/12 - omega^2 r^2/3). Kept because
+        // COLMAP optimised the map with it; it only matters for omega < 0.01 (relative error
+        // < 1e-4 at r = 1). `unproject` inverts this function exactly (Newton polish).
         (omega2 * r2 / 3.0 - omega2 / 12.0 + 1.0, omega2 / 3.0)
     } else if r2 < FOV_EPSILON {
         let t = (omega / 2.0).tan();
@@ -866,6 +884,9 @@ fn newton_2d(
     for _ in 0..MAX_UNDISTORT_ITERATIONS {
         let (du, dv, j) = f(u, v);
         let res = Vector2::new(du - ud, dv - vd);
+        if res.amax() < UNDISTORT_RESIDUAL_TOL {
+            break;
+        }
         let step = j.try_inverse()? * res;
         u -= step.x;
         v -= step.y;
@@ -882,7 +903,7 @@ fn newton_2d(
 /// Fisheye undistortion through the theta mapping: solve `theta_d(theta) = |(ud, vd)|` by
 /// Newton's method, then `r = tan(theta)`.
 fn fisheye_undistort(k: &[f64; 4], ud: f64, vd: f64, max_radius: f64) -> Option<(f64, f64)> {
-    let rd = ud.hypot(vd);
+    let rd = (ud * ud + vd * vd).sqrt();
     if rd <= f64::EPSILON {
         return Some((ud, vd));
     }
@@ -899,7 +920,7 @@ fn fisheye_undistort(k: &[f64; 4], ud: f64, vd: f64, max_radius: f64) -> Option<
         }
         let step = (theta_d - rd) / dtheta_d;
         theta = (theta - step).clamp(0.0, theta_max);
-        if step.abs() < 1e-15 {
+        if step.abs() < 1e-14 {
             break;
         }
     }

@@ -85,7 +85,9 @@ pub fn geodetic_from_ecef(p_ecef_m: &Vector3<f64>) -> Geodetic {
             .atan2(p - WGS84_E2 * WGS84_A_M * cos_b * cos_b * cos_b);
         let (sin_l, cos_l) = new_lat.sin_cos();
         beta = ((1.0 - WGS84_F) * sin_l).atan2(cos_l);
-        let converged = (new_lat - lat_rad).abs() < 1e-15;
+        // Converges to ~1e-16 rad in two steps on and near the Earth; stop once the update is
+        // at rounding level (1e-14 rad = 6e-13 deg) instead of chasing the last ulp.
+        let converged = (new_lat - lat_rad).abs() < 1e-14;
         lat_rad = new_lat;
         if converged {
             break;
