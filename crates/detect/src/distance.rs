@@ -281,20 +281,24 @@ mod neon {
     #[allow(unsafe_code)]
     #[inline]
     pub(super) fn distance_sq_neon(a: &Descriptor, b: &Descriptor) -> u32 {
-        let mut acc = vdupq_n_u32(0);
-        let mut k = 0;
-        while k < 128 {
-            // SAFETY: `k + 16 <= 128`, so both 16-byte loads stay inside the arrays; NEON is
-            // enabled at compile time for this module (`target_feature = "neon"`).
-            let (va, vb) = unsafe { (vld1q_u8(a.as_ptr().add(k)), vld1q_u8(b.as_ptr().add(k))) };
-            let diff = vabdq_u8(va, vb);
-            let lo = vmull_u8(vget_low_u8(diff), vget_low_u8(diff));
-            let hi = vmull_high_u8(diff, diff);
-            acc = vpadalq_u16(acc, lo);
-            acc = vpadalq_u16(acc, hi);
-            k += 16;
+        // SAFETY: this module is compiled only with `target_feature = "neon"` enabled for the
+        // whole crate, so every NEON intrinsic is supported by the CPU; `k + 16 <= 128`, so
+        // both 16-byte loads stay inside the 128-byte arrays.
+        unsafe {
+            let mut acc = vdupq_n_u32(0);
+            let mut k = 0;
+            while k < 128 {
+                let va = vld1q_u8(a.as_ptr().add(k));
+                let vb = vld1q_u8(b.as_ptr().add(k));
+                let diff = vabdq_u8(va, vb);
+                let lo = vmull_u8(vget_low_u8(diff), vget_low_u8(diff));
+                let hi = vmull_high_u8(diff, diff);
+                acc = vpadalq_u16(acc, lo);
+                acc = vpadalq_u16(acc, hi);
+                k += 16;
+            }
+            vaddvq_u32(acc)
         }
-        vaddvq_u32(acc)
     }
 }
 
