@@ -1,16 +1,659 @@
-//! Change regions: clusters of unmatched features (owned by the cluster helper).
+//! Change regions: DBSCAN clusters of unmatched features, their boxes, and a change score that
+//! tells a genuinely new object from a region where matching merely failed
+//! (`docs/change-score.md` explains the score).
+//!
+//! Per cluster:
+//! - `bbox_px`: the tight box around the cluster's keypoints, padded by
+//!   [`RegionConfig::bbox_padding_px`] and clipped to the image;
+//! - `feature_count`, `density` (features per pixel² of the unpadded box);
+//! - the score: the posterior probability (equal priors) that the cluster is a new object
+//!   rather than a matching failure or chance clutter, from two likelihood ratios computed over
+//!   the central part of the box (which a compact object covers):
+//!   1. *occlusion*: of the map points the frame expects there (minus those in front of what is
+//!      hidden there: depth), how many were matched? An object hides the map behind it, so they
+//!      are seen at a small leakage rate `occluder_seen_rate`; under "no change" they are seen
+//!      at the frame's rate.
+//!   2. *local match rate*: of the frame features there, how many matched? A new object's
+//!      features match at `new_object_match_rate` at most; under "no change" at the frame's
+//!      rate.
+//!
+//!   `score = 1 / (1 + exp(-(llr_occlusion + llr_match)))`. A region is reported when it has at
+//!   least [`RegionConfig::min_features`] features and `score >= min_score`.
+//! - [`crop_region`] cuts a region (plus padding) out of the frame for the classifier.
+
+use image::RgbImage;
+use mapdelta_dbscan::{Clustering, Dbscan, DbscanParams};
+
+use crate::error::DetectError;
+use crate::features::FrameFeatures;
+use crate::matching::{MatchResult, UnmatchedReason};
+use crate::projection::ProjectedPoint;
+
+/// Default DBSCAN radius, pixels.
+pub const DEFAULT_EPS_PX: f64 = 20.0;
+/// Default DBSCAN minimum neighbourhood (the point included).
+pub const DEFAULT_MIN_POINTS: usize = 5;
+/// Default minimum number of features of a reported region.
+pub const DEFAULT_MIN_FEATURES: usize = 15;
+/// Default minimum score of a reported region.
+pub const DEFAULT_MIN_SCORE: f32 = 0.99;
+/// Default share of hidden map points still matched inside a new object's box (leakage through
+/// gaps, box corners outside a round silhouette).
+pub const DEFAULT_OCCLUDER_SEEN_RATE: f32 = 0.1;
+/// Default highest match rate of the features on a new object (chance matches).
+pub const DEFAULT_NEW_OBJECT_MATCH_RATE: f32 = 0.1;
+/// Default share of the box width/height cut from each side to get the central part used by
+/// the occlusion test (0.2 keeps the central 60 %, inside the silhouette of a round object).
+pub const DEFAULT_INNER_INSET: f32 = 0.2;
+/// Default depth tolerance: a matched map point counts as "seen behind the object" when its
+/// depth is at least `(1 - tol)` times the median depth of the unseen points it sits among.
+pub const DEFAULT_DEPTH_TOLERANCE: f32 = 0.1;
+
+/// Parameters of [`change_regions`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct RegionConfig {
+    /// DBSCAN radius over unmatched keypoints, pixels.
+    pub eps_px: f64,
+    /// DBSCAN minimum neighbourhood size (scikit-learn's `min_samples`).
+    pub min_points: usize,
+    /// Clusters with fewer features are not reported.
+    pub min_features: usize,
+    /// Clusters scoring lower are not reported. In [0, 1].
+    pub min_score: f32,
+    /// Padding added on each side of the reported box, pixels (>= 0).
+    pub bbox_padding_px: f32,
+    /// Share of the box cut from each side for the occlusion test, in [0, 0.5).
+    pub inner_inset: f32,
+    /// Relative depth tolerance of the occlusion test, in [0, 1).
+    pub depth_tolerance: f32,
+    /// Share of the map points behind a new object that are still matched, in (0, 1).
+    pub occluder_seen_rate: f32,
+    /// Match rate of the features on a new object, in (0, 1).
+    pub new_object_match_rate: f32,
+}
+
+impl Default for RegionConfig {
+    fn default() -> Self {
+        RegionConfig {
+            eps_px: DEFAULT_EPS_PX,
+            min_points: DEFAULT_MIN_POINTS,
+            min_features: DEFAULT_MIN_FEATURES,
+            min_score: DEFAULT_MIN_SCORE,
+            bbox_padding_px: 0.0,
+            inner_inset: DEFAULT_INNER_INSET,
+            depth_tolerance: DEFAULT_DEPTH_TOLERANCE,
+            occluder_seen_rate: DEFAULT_OCCLUDER_SEEN_RATE,
+            new_object_match_rate: DEFAULT_NEW_OBJECT_MATCH_RATE,
+        }
+    }
+}
+
+impl RegionConfig {
+    /// Checks every field's range.
+    pub fn validate(&self) -> Result<(), DetectError> {
+        let bad = |field: &'static str, value: String, reason: &'static str| {
+            Err(DetectError::InvalidConfig {
+                field,
+                value,
+                reason,
+            })
+        };
+        if !(self.eps_px.is_finite() && self.eps_px > 0.0) {
+            return bad(
+                "RegionConfig::eps_px",
+                self.eps_px.to_string(),
+                "must be finite and > 0",
+            );
+        }
+        if self.min_points == 0 {
+            return bad("RegionConfig::min_points", "0".into(), "must be >= 1");
+        }
+        if !(0.0..=1.0).contains(&self.min_score) {
+            return bad(
+                "RegionConfig::min_score",
+                self.min_score.to_string(),
+                "must be in [0, 1]",
+            );
+        }
+        if !(self.bbox_padding_px.is_finite() && self.bbox_padding_px >= 0.0) {
+            return bad(
+                "RegionConfig::bbox_padding_px",
+                self.bbox_padding_px.to_string(),
+                "must be finite and >= 0",
+            );
+        }
+        if !(0.0..0.5).contains(&self.inner_inset) {
+            return bad(
+                "RegionConfig::inner_inset",
+                self.inner_inset.to_string(),
+                "must be in [0, 0.5)",
+            );
+        }
+        if !(0.0..1.0).contains(&self.depth_tolerance) {
+            return bad(
+                "RegionConfig::depth_tolerance",
+                self.depth_tolerance.to_string(),
+                "must be in [0, 1)",
+            );
+        }
+        for (field, v) in [
+            ("RegionConfig::occluder_seen_rate", self.occluder_seen_rate),
+            (
+                "RegionConfig::new_object_match_rate",
+                self.new_object_match_rate,
+            ),
+        ] {
+            if !(v > 0.0 && v < 1.0) {
+                return bad(field, v.to_string(), "must be in (0, 1)");
+            }
+        }
+        Ok(())
+    }
+}
+
+/// The numbers behind a region's score (for logs, annotation and `docs/change-score.md`).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct ScoreComponents {
+    /// Projected map points in the central part of the box, not in front of the hidden ones.
+    pub expected_inner: u32,
+    /// How many of those were matched (seen).
+    pub seen_inner: u32,
+    /// Projected points in the central part that lie in front of the hidden ones (excluded).
+    pub in_front_inner: u32,
+    /// Share of all projected points of the frame that were matched.
+    pub frame_seen_rate: f32,
+    /// Log-likelihood ratio (natural log) new object vs no change from the expected points.
+    pub llr_occlusion: f64,
+    /// Frame features in the central part of the box.
+    pub features_inner: u32,
+    /// How many of those were matched.
+    pub matched_inner: u32,
+    /// Share of all frame features that were matched.
+    pub frame_match_rate: f32,
+    /// Log-likelihood ratio new object vs no change from the local match rate.
+    pub llr_match: f64,
+    /// Share of the cluster's features that had a close but ambiguous or conflicting candidate
+    /// (the map explains them: a sign of a matching failure; informational, not in the score).
+    pub explained_share: f32,
+}
 
 /// A region of the frame that looks new.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ChangeRegion {
-    /// Bounding box `[x_min, y_min, x_max, y_max]`, pixels.
+    /// Bounding box `[x_min, y_min, x_max, y_max]`, pixels (padded, clipped to the image).
     pub bbox_px: [f32; 4],
     /// Number of features in the cluster.
     pub feature_count: usize,
-    /// Features per pixel² of the box.
+    /// Features per pixel² of the unpadded box.
     pub density: f32,
-    /// Change score (higher = more likely a genuinely new object).
+    /// Change score in [0, 1] (higher = more likely a genuinely new object).
     pub score: f32,
-    /// Indices of the frame features in the cluster.
+    /// Indices of the frame features in the cluster, ascending.
     pub feature_indices: Vec<u32>,
+    /// DBSCAN label of the cluster (0-based, scikit-learn's numbering).
+    pub cluster_label: u32,
+    /// Whether the region passes `min_features` and `min_score`.
+    pub accepted: bool,
+    /// The numbers the score is made of.
+    pub components: ScoreComponents,
+}
+
+/// Every DBSCAN cluster of the unmatched features with its box and score, accepted or not, in
+/// cluster-label order. `camera_size_px` is (width, height) for clipping the boxes.
+///
+/// Errors: an invalid config, or features not index-aligned. Unmatched features with
+/// non-finite positions or out-of-range indices are skipped.
+pub fn candidate_regions(
+    features: &FrameFeatures,
+    projected: &[ProjectedPoint],
+    result: &MatchResult,
+    camera_size_px: (u32, u32),
+    cfg: &RegionConfig,
+) -> Result<Vec<ChangeRegion>, DetectError> {
+    cfg.validate()?;
+    features.validate()?;
+    let kps = &features.keypoints;
+    let mut feature_ids = Vec::with_capacity(result.unmatched_features.len());
+    let mut points = Vec::with_capacity(result.unmatched_features.len());
+    for &f in &result.unmatched_features {
+        if let Some(kp) = kps.get(f as usize) {
+            if kp.x_px.is_finite() && kp.y_px.is_finite() {
+                feature_ids.push(f);
+                points.push([kp.x_px, kp.y_px]);
+            }
+        }
+    }
+    let mut clustering = Clustering::default();
+    Dbscan::new()
+        .run(
+            &points,
+            &DbscanParams {
+                eps_px: cfg.eps_px,
+                min_points: cfg.min_points,
+            },
+            &mut clustering,
+        )
+        .map_err(|e| DetectError::InvalidConfig {
+            field: "RegionConfig (DBSCAN)",
+            value: e.to_string(),
+            reason: "rejected by DBSCAN",
+        })?;
+
+    // Frame-wide rates.
+    let mut matched_feature = vec![false; kps.len()];
+    for m in &result.matches {
+        if let Some(flag) = matched_feature.get_mut(m.feature_index as usize) {
+            *flag = true;
+        }
+    }
+    let mut seen_point = vec![true; projected.len()];
+    for &u in &result.unseen_points {
+        if let Some(flag) = seen_point.get_mut(u as usize) {
+            *flag = false;
+        }
+    }
+    let reason_of: std::collections::HashMap<u32, UnmatchedReason> = result
+        .unmatched_features
+        .iter()
+        .copied()
+        .zip(result.unmatched_reasons.iter().copied())
+        .collect();
+    let frame_match_rate = rate(
+        matched_feature.iter().filter(|&&m| m).count(),
+        kps.len(),
+    );
+    let frame_seen_rate = rate(
+        seen_point.iter().filter(|&&s| s).count(),
+        projected.len(),
+    );
+
+    let (width, height) = (camera_size_px.0 as f32, camera_size_px.1 as f32);
+    let mut regions = Vec::with_capacity(clustering.num_clusters);
+    for (label, members) in clustering.members().into_iter().enumerate() {
+        let mut indices: Vec<u32> = members
+            .iter()
+            .filter_map(|&m| feature_ids.get(m as usize).copied())
+            .collect();
+        indices.sort_unstable();
+        let Some(tight) = bbox_of(indices.iter().filter_map(|&f| kps.get(f as usize))) else {
+            continue;
+        };
+        let area = ((tight[2] - tight[0]) * (tight[3] - tight[1])).max(1.0);
+        let density = indices.len() as f32 / area;
+
+        let inner = inset(&tight, cfg.inner_inset);
+
+        // Local match rate over the frame features in the central part.
+        let (mut features_inner, mut matched_inner) = (0u32, 0u32);
+        for (kp, &m) in kps.iter().zip(&matched_feature) {
+            if contains(&inner, kp.x_px, kp.y_px) {
+                features_inner += 1;
+                matched_inner += u32::from(m);
+            }
+        }
+        let llr_match = binomial_llr(
+            matched_inner,
+            features_inner,
+            f64::from(cfg.new_object_match_rate),
+            f64::from(frame_match_rate),
+        );
+
+        // Occlusion test over the central part, with depth.
+        let mut unseen_depths = Vec::new();
+        let mut seen_depths = Vec::new();
+        for (p, &seen) in projected.iter().zip(&seen_point) {
+            if contains(&inner, p.pixel_px[0], p.pixel_px[1]) && p.depth_m.is_finite() {
+                if seen {
+                    seen_depths.push(p.depth_m);
+                } else {
+                    unseen_depths.push(p.depth_m);
+                }
+            }
+        }
+        let mut expected_inner = unseen_depths.len() as u32;
+        let (mut seen_inner, mut in_front_inner) = (0u32, 0u32);
+        match median(&mut unseen_depths) {
+            Some(hidden_depth_m) => {
+                let behind_limit = hidden_depth_m * (1.0 - cfg.depth_tolerance);
+                for &d in &seen_depths {
+                    if d >= behind_limit {
+                        expected_inner += 1;
+                        seen_inner += 1;
+                    } else {
+                        in_front_inner += 1;
+                    }
+                }
+            }
+            None => {
+                expected_inner += seen_depths.len() as u32;
+                seen_inner += seen_depths.len() as u32;
+            }
+        }
+        let llr_occlusion = binomial_llr(
+            seen_inner,
+            expected_inner,
+            f64::from(cfg.occluder_seen_rate),
+            f64::from(frame_seen_rate),
+        );
+        let llr = llr_occlusion + llr_match;
+        let score = (1.0 / (1.0 + (-llr).exp())) as f32;
+
+        let explained = indices
+            .iter()
+            .filter(|f| reason_of.get(f).is_some_and(|r| {
+                matches!(r, UnmatchedReason::Ambiguous | UnmatchedReason::LostConflict)
+            }))
+            .count();
+        let explained_share = rate(explained, indices.len());
+
+        let pad = cfg.bbox_padding_px;
+        let bbox_px = [
+            (tight[0] - pad).max(0.0),
+            (tight[1] - pad).max(0.0),
+            (tight[2] + pad).min(width),
+            (tight[3] + pad).min(height),
+        ];
+        regions.push(ChangeRegion {
+            bbox_px,
+            feature_count: indices.len(),
+            density,
+            score,
+            accepted: indices.len() >= cfg.min_features && score >= cfg.min_score,
+            feature_indices: indices,
+            cluster_label: label as u32,
+            components: ScoreComponents {
+                expected_inner,
+                seen_inner,
+                in_front_inner,
+                frame_seen_rate,
+                llr_occlusion,
+                features_inner,
+                matched_inner,
+                frame_match_rate,
+                llr_match,
+                explained_share,
+            },
+        });
+    }
+    Ok(regions)
+}
+
+/// The accepted change regions of a frame (see [`candidate_regions`]), in cluster-label order.
+pub fn change_regions(
+    features: &FrameFeatures,
+    projected: &[ProjectedPoint],
+    result: &MatchResult,
+    camera_size_px: (u32, u32),
+    cfg: &RegionConfig,
+) -> Result<Vec<ChangeRegion>, DetectError> {
+    let mut regions = candidate_regions(features, projected, result, camera_size_px, cfg)?;
+    regions.retain(|r| r.accepted);
+    Ok(regions)
+}
+
+/// Crop of `image` around `bbox_px` (`[x_min, y_min, x_max, y_max]`, pixels, max exclusive)
+/// grown by `padding_px` on each side and clipped to the image; `None` when the clipped box is
+/// empty or any input is not finite.
+pub fn crop_region(image: &RgbImage, bbox_px: [f32; 4], padding_px: f32) -> Option<RgbImage> {
+    if !(bbox_px.iter().all(|v| v.is_finite()) && padding_px.is_finite()) {
+        return None;
+    }
+    let (w, h) = (image.width() as f32, image.height() as f32);
+    let x0 = (bbox_px[0] - padding_px).floor().clamp(0.0, w);
+    let y0 = (bbox_px[1] - padding_px).floor().clamp(0.0, h);
+    let x1 = (bbox_px[2] + padding_px).ceil().clamp(0.0, w);
+    let y1 = (bbox_px[3] + padding_px).ceil().clamp(0.0, h);
+    if x1 <= x0 || y1 <= y0 {
+        return None;
+    }
+    let view = image::imageops::crop_imm(
+        image,
+        x0 as u32,
+        y0 as u32,
+        (x1 - x0) as u32,
+        (y1 - y0) as u32,
+    );
+    Some(view.to_image())
+}
+
+fn rate(count: usize, total: usize) -> f32 {
+    if total == 0 {
+        0.0
+    } else {
+        count as f32 / total as f32
+    }
+}
+
+fn bbox_of<'a>(kps: impl Iterator<Item = &'a crate::features::Keypoint>) -> Option<[f32; 4]> {
+    let mut b = [f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY];
+    let mut any = false;
+    for kp in kps {
+        any = true;
+        b[0] = b[0].min(kp.x_px);
+        b[1] = b[1].min(kp.y_px);
+        b[2] = b[2].max(kp.x_px);
+        b[3] = b[3].max(kp.y_px);
+    }
+    any.then_some(b)
+}
+
+fn contains(b: &[f32; 4], x: f32, y: f32) -> bool {
+    x >= b[0] && x <= b[2] && y >= b[1] && y <= b[3]
+}
+
+fn inset(b: &[f32; 4], share: f32) -> [f32; 4] {
+    let dx = (b[2] - b[0]) * share;
+    let dy = (b[3] - b[1]) * share;
+    [b[0] + dx, b[1] + dy, b[2] - dx, b[3] - dy]
+}
+
+fn median(values: &mut [f32]) -> Option<f32> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_unstable_by(f32::total_cmp);
+    values.get(values.len() / 2).copied()
+}
+
+/// Log-likelihood ratio of `k` successes in `n` trials under success rate `p1` against `p0`:
+/// `k ln(p1/p0) + (n-k) ln((1-p1)/(1-p0))`. Zero when the test cannot tell the two apart
+/// (`p0 <= p1`: the frame's own rate is already as low as the new-object rate) or `n = 0`.
+pub fn binomial_llr(k: u32, n: u32, p1: f64, p0: f64) -> f64 {
+    if n == 0 || p0 <= p1 || p0 >= 1.0 || p1 <= 0.0 {
+        return 0.0;
+    }
+    let k = f64::from(k.min(n));
+    let rest = f64::from(n) - k;
+    k * (p1 / p0).ln() + rest * ((1.0 - p1) / (1.0 - p0)).ln()
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::features::Keypoint;
+    use crate::matching::Match;
+
+    #[test]
+    fn binomial_llr_values() {
+        // 0 of 10 seen, occluder rate 0.1 vs frame 0.5: 10 ln(0.9 / 0.5).
+        assert!((binomial_llr(0, 10, 0.1, 0.5) - 10.0 * (0.9f64 / 0.5).ln()).abs() < 1e-12);
+        // 5 of 10 at the frame rate: strongly against the new-object hypothesis.
+        let v = binomial_llr(5, 10, 0.1, 0.5);
+        assert!((v - (5.0 * (0.2f64).ln() + 5.0 * (1.8f64).ln())).abs() < 1e-12);
+        assert!(v < -3.0);
+        assert_eq!(binomial_llr(0, 0, 0.1, 0.5), 0.0);
+        assert_eq!(binomial_llr(0, 10, 0.1, 0.05), 0.0);
+    }
+
+    fn kp(x: f32, y: f32) -> Keypoint {
+        Keypoint {
+            x_px: x,
+            y_px: y,
+            scale_px: 2.0,
+            orientation_rad: 0.0,
+        }
+    }
+
+    /// A frame with a lattice of map points (every 10 px) at depth 5 m, each with a feature.
+    /// `occluder`: the points in [200, 300]² are hidden and replaced by new features (a new
+    /// object at 3 m); `failure`: the same points are present but unmatched.
+    fn frame(occluder: bool) -> (FrameFeatures, Vec<ProjectedPoint>, MatchResult) {
+        let mut features = FrameFeatures::default();
+        let mut projected = Vec::new();
+        let mut result = MatchResult::default();
+        let mut idx = 0u32;
+        for gy in 0..50 {
+            for gx in 0..60 {
+                let (x, y) = (gx as f32 * 10.0 + 5.0, gy as f32 * 10.0 + 5.0);
+                projected.push(ProjectedPoint {
+                    map_index: idx,
+                    pixel_px: [x, y],
+                    depth_m: 5.0,
+                    radius_px: 4.0,
+                });
+                let inside = (200.0..=300.0).contains(&x) && (200.0..=300.0).contains(&y);
+                let fi = features.keypoints.len() as u32;
+                // Every 7th point elsewhere (isolated, away from the region) is unmatched: the
+                // frame's failure rate.
+                let near = (180.0..=320.0).contains(&x) && (180.0..=320.0).contains(&y);
+                let unmatched = inside || (idx % 7 == 0 && !near);
+                if inside && occluder {
+                    // New object: feature at an offset position, the map point is hidden.
+                    features.keypoints.push(kp(x + 3.0, y + 3.0));
+                } else {
+                    features.keypoints.push(kp(x, y));
+                }
+                features.descriptors.push([0u8; 128]);
+                if unmatched {
+                    result.unmatched_features.push(fi);
+                    result.unseen_points.push(idx);
+                } else {
+                    result.matches.push(Match {
+                        feature_index: fi,
+                        map_index: idx,
+                        projected_index: idx,
+                        distance_sq: 0,
+                    });
+                }
+                idx += 1;
+            }
+        }
+        if !occluder {
+            // In the failure case half of the region (a checkerboard) still matches: matching
+            // "merely failed" there more often than elsewhere, but the map is present.
+            let mut keep = Vec::new();
+            let mut unseen = Vec::new();
+            for &f in &result.unmatched_features {
+                let k = features.keypoints[f as usize];
+                let inside = (200.0..=300.0).contains(&k.x_px) && (200.0..=300.0).contains(&k.y_px);
+                let checker = ((k.x_px as u32 / 10) + (k.y_px as u32 / 10)) % 2 == 1;
+                if inside && checker {
+                    result.matches.push(Match {
+                        feature_index: f,
+                        map_index: f,
+                        projected_index: f,
+                        distance_sq: 0,
+                    });
+                } else {
+                    keep.push(f);
+                    unseen.push(f);
+                }
+            }
+            result.unmatched_features = keep;
+            result.unseen_points = unseen;
+            result.matches.sort_by_key(|m| m.feature_index);
+        }
+        (features, projected, result)
+    }
+
+    #[test]
+    fn occluder_scores_high_and_failure_low() {
+        let cfg = RegionConfig {
+            eps_px: 15.0,
+            min_points: 4,
+            ..RegionConfig::default()
+        };
+        let (f, p, r) = frame(true);
+        let regions = candidate_regions(&f, &p, &r, (600, 500), &cfg).unwrap();
+        let best = regions.iter().max_by_key(|r| r.feature_count).unwrap();
+        assert_eq!(best.feature_count, 100);
+        assert_eq!(best.bbox_px, [208.0, 208.0, 298.0, 298.0]);
+        assert!(best.accepted, "{best:?}");
+        assert!(best.score > 0.999, "{best:?}");
+        assert_eq!(best.components.seen_inner, 0);
+
+        let (f, p, r) = frame(false);
+        let regions = candidate_regions(&f, &p, &r, (600, 500), &cfg).unwrap();
+        assert!(!regions.is_empty());
+        for region in &regions {
+            assert!(!region.accepted, "{region:?}");
+        }
+    }
+
+    #[test]
+    fn depth_excludes_points_in_front() {
+        let cfg = RegionConfig {
+            eps_px: 15.0,
+            min_points: 4,
+            ..RegionConfig::default()
+        };
+        let (f, mut p, mut r) = frame(true);
+        // A matched point in front (1 m) inside the region is no contradiction.
+        let front = p.len() as u32;
+        p.push(ProjectedPoint {
+            map_index: front,
+            pixel_px: [250.0, 250.0],
+            depth_m: 1.0,
+            radius_px: 4.0,
+        });
+        r.matches.push(Match {
+            feature_index: 0,
+            map_index: front,
+            projected_index: front,
+            distance_sq: 0,
+        });
+        let regions = candidate_regions(&f, &p, &r, (600, 500), &cfg).unwrap();
+        let best = regions.iter().max_by_key(|r| r.feature_count).unwrap();
+        assert_eq!(best.components.in_front_inner, 1);
+        assert_eq!(best.components.seen_inner, 0);
+        assert!(best.accepted);
+    }
+
+    #[test]
+    fn config_is_validated() {
+        let (f, p, r) = frame(true);
+        for cfg in [
+            RegionConfig {
+                eps_px: 0.0,
+                ..RegionConfig::default()
+            },
+            RegionConfig {
+                min_score: 1.5,
+                ..RegionConfig::default()
+            },
+            RegionConfig {
+                inner_inset: 0.5,
+                ..RegionConfig::default()
+            },
+        ] {
+            assert!(matches!(
+                candidate_regions(&f, &p, &r, (600, 500), &cfg),
+                Err(DetectError::InvalidConfig { .. })
+            ));
+        }
+    }
+
+    #[test]
+    fn crop_clips_and_pads() {
+        let mut img = RgbImage::new(100, 50);
+        img.put_pixel(10, 10, image::Rgb([255, 0, 0]));
+        let c = crop_region(&img, [10.0, 10.0, 20.0, 20.0], 2.0).unwrap();
+        assert_eq!((c.width(), c.height()), (14, 14));
+        assert_eq!(c.get_pixel(2, 2), &image::Rgb([255, 0, 0]));
+        let c = crop_region(&img, [90.0, 40.0, 120.0, 80.0], 5.0).unwrap();
+        assert_eq!((c.width(), c.height()), (15, 15));
+        assert!(crop_region(&img, [200.0, 10.0, 220.0, 20.0], 0.0).is_none());
+        assert!(crop_region(&img, [f32::NAN, 10.0, 20.0, 20.0], 0.0).is_none());
+    }
 }
