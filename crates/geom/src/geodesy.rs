@@ -67,32 +67,43 @@ pub fn ecef_from_geodetic(g: &Geodetic) -> Vector3<f64> {
 
 /// WGS84 geodetic position of an ECEF point (metres).
 ///
-/// Bowring's iteration on the parametric latitude, run to convergence (at most 8 steps, two
-/// suffice on and near the Earth); latitude error below 1e-11 degrees and height error below
-/// 0.01 mm from the centre of the Earth to beyond geostationary orbit, poles and equator
-/// included. The height uses the formula that stays exact at the poles. A non-finite input gives
-/// non-finite fields; the Earth's centre gives latitude 0 and height `-a`.
+/// Bowring's iteration on the parametric latitude, run to convergence (two steps suffice on and
+/// near the Earth, at most 8), done on (sin, cos) pairs so the loop needs no trigonometric calls;
+/// latitude error below 1e-10 degrees and height error below 0.1 mm from 10 km below the
+/// ellipsoid to beyond geostationary orbit, poles and equator included. The height uses the form
+/// that stays exact at the poles. A non-finite input gives non-finite fields; the Earth's centre
+/// gives latitude 0 and height `-a`.
 pub fn geodetic_from_ecef(p_ecef_m: &Vector3<f64>) -> Geodetic {
     let (x, y, z) = (p_ecef_m.x, p_ecef_m.y, p_ecef_m.z);
-    let p = x.hypot(y);
+    let p = (x * x + y * y).sqrt();
     let lon_rad = y.atan2(x);
-    // Parametric (reduced) latitude start value.
-    let mut beta = z.atan2((1.0 - WGS84_F) * p);
-    let mut lat_rad = 0.0;
+    // Unit vector (sin, cos) of an angle with tangent a / b; the equator for (0, 0).
+    let unit = |a: f64, b: f64| {
+        let n = (a * a + b * b).sqrt();
+        if n > 0.0 {
+            (a / n, b / n)
+        } else {
+            (0.0, 1.0)
+        }
+    };
+    // Parametric (reduced) latitude start value: tan(beta) = z / ((1 - f) p).
+    let (mut sin_b, mut cos_b) = unit(z, (1.0 - WGS84_F) * p);
+    let (mut num, mut den) = (z, p);
+    let (mut sin_l_prev, mut cos_l_prev) = (f64::NAN, f64::NAN);
     for _ in 0..8 {
-        let (sin_b, cos_b) = beta.sin_cos();
-        let new_lat = (z + WGS84_EP2 * WGS84_B_M * sin_b * sin_b * sin_b)
-            .atan2(p - WGS84_E2 * WGS84_A_M * cos_b * cos_b * cos_b);
-        let (sin_l, cos_l) = new_lat.sin_cos();
-        beta = ((1.0 - WGS84_F) * sin_l).atan2(cos_l);
-        // Converges to ~1e-16 rad in two steps on and near the Earth; stop once the update is
-        // at rounding level (1e-14 rad = 6e-13 deg) instead of chasing the last ulp.
-        let converged = (new_lat - lat_rad).abs() < 1e-14;
-        lat_rad = new_lat;
+        num = z + WGS84_EP2 * WGS84_B_M * sin_b * sin_b * sin_b;
+        den = p - WGS84_E2 * WGS84_A_M * cos_b * cos_b * cos_b;
+        let (sin_l, cos_l) = unit(num, den);
+        (sin_b, cos_b) = unit((1.0 - WGS84_F) * sin_l, cos_l);
+        // Converges to ~1e-16 in two steps near the Earth; stop at rounding level (one of sin
+        // and cos has slope >= 0.7, so this bounds the latitude update by ~1.5e-15 rad).
+        let converged = (sin_l - sin_l_prev).abs().max((cos_l - cos_l_prev).abs()) < 1e-15;
+        (sin_l_prev, cos_l_prev) = (sin_l, cos_l);
         if converged {
             break;
         }
     }
+    let lat_rad = num.atan2(den);
     let (sin_l, cos_l) = lat_rad.sin_cos();
     let h_m = p * cos_l + z * sin_l - WGS84_A_M * (1.0 - WGS84_E2 * sin_l * sin_l).sqrt();
     Geodetic {
