@@ -71,6 +71,18 @@ pub enum GeomError {
         /// Why it was rejected.
         reason: &'static str,
     },
+    /// A 3x3 matrix that is not a rotation (not orthonormal within tolerance, or a reflection).
+    #[error(
+        "{what} is not a rotation matrix: max |R^T R - I| = {orthonormality_error:e}, det = {det}"
+    )]
+    NotARotation {
+        /// What the matrix is.
+        what: &'static str,
+        /// Largest entry of `|R^T R - I|`.
+        orthonormality_error: f64,
+        /// Determinant (must be +1).
+        det: f64,
+    },
     /// A translation or point with a non-finite component.
     #[error("non-finite vector {what}: {value:?}")]
     NonFiniteVector {

@@ -174,6 +174,26 @@ pub struct CameraMount {
 }
 
 impl CameraMount {
+    /// A mount from `R_body_camera` as row-major rows (as `rig.toml` writes it) and the lever
+    /// arm (camera centre in body FRD, metres). Validates the matrix
+    /// ([`crate::rotation::rot_from_rows`]) and the lever arm (finite).
+    pub fn from_rows(
+        rot_body_from_camera_rows: [[f64; 3]; 3],
+        lever_arm_body_m: [f64; 3],
+    ) -> Result<Self, GeomError> {
+        let rot = crate::rotation::rot_from_rows(rot_body_from_camera_rows, "R_body_camera")?;
+        if lever_arm_body_m.iter().any(|c| !c.is_finite()) {
+            return Err(GeomError::NonFiniteVector {
+                what: "lever_arm_body_m",
+                value: lever_arm_body_m,
+            });
+        }
+        Ok(Self {
+            rot_body_from_camera: UnitQuaternion::from_rotation_matrix(&rot),
+            lever_arm_body_m: Vector3::from(lever_arm_body_m),
+        })
+    }
+
     /// The mount as a transform `Body <- Camera`.
     pub fn body_from_camera(&self) -> Pose<Body, Camera> {
         Pose::new(self.rot_body_from_camera, self.lever_arm_body_m)

@@ -22,6 +22,29 @@ pub fn quat_enu_from_ned() -> UnitQuaternion<f64> {
     UnitQuaternion::from_rotation_matrix(&rot_enu_from_ned())
 }
 
+/// Largest accepted `max |R^T R - I|` for a matrix given as a rotation (config files carry 12
+/// significant digits; 1e-6 also accepts hand-typed 6-digit matrices).
+pub const ROTATION_MATRIX_TOLERANCE: f64 = 1e-6;
+
+/// A rotation from a row-major 3x3 matrix (e.g. `R_body_camera` in `rig.toml`), re-orthonormalised
+/// to the nearest rotation. Rejects non-finite entries, matrices that are not orthonormal within
+/// [`ROTATION_MATRIX_TOLERANCE`], and reflections (`det < 0`). `what` names the matrix in the error.
+pub fn rot_from_rows(rows: [[f64; 3]; 3], what: &'static str) -> Result<Rotation3<f64>, GeomError> {
+    let m = Matrix3::from_fn(|i, j| rows[i][j]);
+    let err = (m.transpose() * m - Matrix3::identity()).abs().max();
+    let det = m.determinant();
+    let bad_err = err.is_nan() || err > ROTATION_MATRIX_TOLERANCE;
+    if bad_err || det.is_nan() || det <= 0.0 {
+        return Err(GeomError::NotARotation {
+            what,
+            orthonormality_error: err,
+            det,
+        });
+    }
+    // Nearest rotation (polar decomposition through the quaternion fit).
+    Ok(UnitQuaternion::from_matrix(&m).to_rotation_matrix())
+}
+
 /// Smallest accepted quaternion norm before normalisation.
 const MIN_QUAT_NORM: f64 = 1e-9;
 

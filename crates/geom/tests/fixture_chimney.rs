@@ -11,7 +11,7 @@ use mapdelta_geom::camera::{Camera, CameraModel};
 use mapdelta_geom::geodesy::{Geodetic, LocalTangentFrame};
 use mapdelta_geom::pose::{Body, Camera as CameraFrame, CameraMount, Pose, World};
 use mapdelta_geom::rotation::{angle_between_deg, quat_from_wxyz};
-use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector2, Vector3};
+use nalgebra::{UnitQuaternion, Vector2, Vector3};
 use serde_json::Value;
 
 fn fixture() -> PathBuf {
@@ -168,12 +168,9 @@ fn wxyz(v: &Value) -> UnitQuaternion<f64> {
 fn rig_mount(gt: &Value) -> CameraMount {
     let r = &gt["rig"]["R_body_camera"];
     let e = |i: usize, j: usize| r[i][j].as_f64().unwrap_or(f64::NAN);
-    #[rustfmt::skip]
-    let m = Matrix3::new(e(0, 0), e(0, 1), e(0, 2), e(1, 0), e(1, 1), e(1, 2), e(2, 0), e(2, 1), e(2, 2));
-    CameraMount {
-        rot_body_from_camera: UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix(&m)),
-        lever_arm_body_m: vec3(&gt["rig"]["lever_arm_body_m"]),
-    }
+    let rows = [0, 1, 2].map(|i| [e(i, 0), e(i, 1), e(i, 2)]);
+    let l = vec3(&gt["rig"]["lever_arm_body_m"]);
+    CameraMount::from_rows(rows, [l.x, l.y, l.z]).unwrap_or_else(|e| panic!("{e}"))
 }
 
 #[test]

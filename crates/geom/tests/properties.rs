@@ -181,3 +181,70 @@ fn enu_ned_rotation_and_known_geodesy() {
     let up = frame.enu_from_geodetic(&Geodetic::new(30.2862, -97.7365, 190.0));
     assert!((up - Vector3::new(0.0, 0.0, 10.0)).norm() < 1e-8, "{up}");
 }
+
+#[test]
+fn rotation_matrix_validation() {
+    use mapdelta_geom::rotation::rot_from_rows;
+    // rig.toml's R_body_camera (12 digits)
+    let rows = [
+        [0.0, -0.573576436351, 0.819152044289],
+        [1.0, 0.0, 0.0],
+        [0.0, 0.819152044289, 0.573576436351],
+    ];
+    let r = rot_from_rows(rows, "R_body_camera").unwrap_or_else(|e| panic!("{e}"));
+    // camera z (optical axis) in body: forward and 35 deg down (FRD: +z is down)
+    let axis = r * Vector3::z();
+    assert!((axis - Vector3::new(0.819152044289, 0.0, 0.573576436351)).norm() < 1e-11);
+    assert!((axis.z.asin().to_degrees() - 35.0).abs() < 1e-9);
+    let reflection = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, -1.0]];
+    assert!(rot_from_rows(reflection, "m").is_err());
+    let sheared = [[1.0, 0.01, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    assert!(rot_from_rows(sheared, "m").is_err());
+    let nan = [[f64::NAN, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    assert!(rot_from_rows(nan, "m").is_err());
+    assert!(mapdelta_geom::pose::CameraMount::from_rows(rows, [0.1, f64::NAN, 0.0]).is_err());
+}
+
+#[test]
+fn fold_over_guard_rejects_points_and_pixels_beyond_the_monotonic_radius() {
+    use mapdelta_geom::camera::CameraModel;
+    // SIMPLE_RADIAL k = -0.2: r_d(r) = r (1 - 0.2 r^2) peaks at r = 1/sqrt(0.6) = 1.29,
+    // r_d = 0.861 (f = 500 -> 430 px from the centre).
+    let cam = Camera::new(
+        CameraModel::SimpleRadial,
+        1280,
+        1280,
+        vec![500.0, 640.0, 640.0, -0.2],
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let r_max = 1.0 / 0.6f64.sqrt();
+    assert!((cam.max_normalized_radius() - r_max).abs() < 1e-9);
+    // A point at r = 2.0 would land at r_d = 2 (1 - 0.8) = 0.4, well inside the image: rejected.
+    assert!(cam.project(&Vector3::new(2.0, 0.0, 1.0)).is_none());
+    assert!(cam.project(&Vector3::new(1.2, 0.0, 1.0)).is_some());
+    // A pixel beyond the largest distorted radius has no ray.
+    assert!(cam
+        .unproject(&Vector2::new(640.0 + 500.0 * 0.87, 640.0))
+        .is_none());
+    let ray = cam
+        .unproject(&Vector2::new(640.0 + 500.0 * 0.4, 640.0))
+        .unwrap_or_else(|| panic!());
+    // the ray on the monotonic branch, not the folded one at r = 2
+    assert!(ray.x < r_max && (ray.x * (1.0 - 0.2 * ray.x * ray.x) - 0.4).abs() < 1e-12);
+    // Fisheye: beyond 90 degrees there is no ray.
+    let fish = Camera::new(
+        CameraModel::OpenCvFisheye,
+        1000,
+        1000,
+        vec![200.0, 200.0, 500.0, 500.0, 0.0, 0.0, 0.0, 0.0],
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    // equidistant: r_px = f theta; theta = 95 deg
+    assert!(fish
+        .unproject(&Vector2::new(500.0 + 200.0 * 95f64.to_radians(), 500.0))
+        .is_none());
+    let r = fish
+        .unproject(&Vector2::new(500.0 + 200.0 * 80f64.to_radians(), 500.0))
+        .unwrap_or_else(|| panic!());
+    assert!((r.x.atan().to_degrees() - 80.0).abs() < 1e-9);
+}
