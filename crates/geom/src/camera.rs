@@ -932,7 +932,8 @@ fn fisheye_undistort(k: &[f64; 4], ud: f64, vd: f64, max_radius: f64) -> Option<
 }
 
 /// Radial profile derivative `d r_d / d r` of the lens at undistorted radius `r` (radial part
-/// only: tangential and thin-prism terms are small and ignored here).
+/// only: tangential and thin-prism terms are small and ignored here); negative where the
+/// profile is not increasing or the radial factor is not positive.
 fn radial_derivative(lens: &Lens, r: f64) -> f64 {
     match *lens {
         Lens::Pinhole | Lens::Fov { .. } => 1.0,
@@ -941,7 +942,13 @@ fn radial_derivative(lens: &Lens, r: f64) -> f64 {
         } => {
             let r2 = r * r;
             let (s, ds) = brown_radial(k, rational, r2);
-            s + 2.0 * r2 * ds
+            if s > 0.0 {
+                s + 2.0 * r2 * ds
+            } else {
+                // Past a zero or a pole of the radial factor (FULL_OPENCV's denominator): the
+                // derivative may be positive on both sides of a pole, the profile is not.
+                -1.0
+            }
         }
         Lens::Fisheye { ref k } => {
             let (_, dtheta_d) = fisheye_theta_d(k, r.atan());

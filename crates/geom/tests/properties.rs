@@ -231,6 +231,23 @@ fn fold_over_guard_rejects_points_and_pixels_beyond_the_monotonic_radius() {
         .unwrap_or_else(|| panic!());
     // the ray on the monotonic branch, not the folded one at r = 2
     assert!(ray.x < r_max && (ray.x * (1.0 - 0.2 * ray.x * ray.x) - 0.4).abs() < 1e-12);
+    // FULL_OPENCV with a pole of the rational factor at r = 1 (k4 = -1: s = 1 / (1 - r^2)).
+    let pole = Camera::new(
+        CameraModel::FullOpenCv,
+        1280,
+        1280,
+        vec![
+            500.0, 500.0, 640.0, 640.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0,
+        ],
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    assert!(
+        (pole.max_normalized_radius() - 1.0).abs() < 1e-9,
+        "{}",
+        pole.max_normalized_radius()
+    );
+    assert!(pole.project(&Vector3::new(1.5, 0.0, 1.0)).is_none());
+    assert!(pole.project(&Vector3::new(0.5, 0.0, 1.0)).is_some());
     // Fisheye: beyond 90 degrees there is no ray.
     let fish = Camera::new(
         CameraModel::OpenCvFisheye,
