@@ -1,0 +1,187 @@
+//! Separable Gaussian smoothing with VLFeat's kernel (`_vl_sift_smooth`): width
+//! `max(ceil(4 sigma), 1)`, normalised in single precision, edges padded by continuity,
+//! vertical pass then horizontal pass, taps accumulated in the same order as VLFeat.
+//!
+//! Works on a *band* of image rows: rows outside the band are replaced by the band's edge rows,
+//! so the first and last few rows of a band that does not touch the image border are not exact;
+//! callers keep enough overlap (see `octave::halo_rows`).
+
+use rayon::prelude::*;
+
+/// A normalised, symmetric Gaussian kernel.
+#[derive(Debug, Clone)]
+pub(crate) struct Kernel {
+    /// Half-width (taps `-radius..=radius`).
+    pub radius: usize,
+    /// `2 * radius + 1` taps.
+    pub taps: Vec<f32>,
+}
+
+impl Kernel {
+    /// VLFeat's kernel for `sigma` (> 0).
+    pub fn new(sigma: f64) -> Self {
+        let radius = ((4.0 * sigma).ceil() as usize).max(1);
+        let mut taps: Vec<f32> = (0..2 * radius + 1)
+            .map(|j| {
+                let d = (j as f32 - radius as f32) / sigma as f32;
+                (-0.5 * (d * d) as f64).exp() as f32
+            })
+            .collect();
+        let mut acc = 0f32;
+        for t in &taps {
+            acc += *t;
+        }
+        for t in &mut taps {
+            *t /= acc;
+        }
+        Self { radius, taps }
+    }
+}
+
+/// Rows per parallel task.
+fn rows_per_task(rows: usize, threads: usize) -> usize {
+    (rows / (threads * 4).max(1)).max(1)
+}
+
+/// Vertical pass: `dst[r] = sum_k taps[k] * src[clamp(r + k - radius)]`, rows clamped to the band.
+pub(crate) fn vertical(
+    src: &[f32],
+    dst: &mut [f32],
+    w: usize,
+    rows: usize,
+    k: &Kernel,
+    threads: usize,
+) {
+    if w == 0 || rows == 0 {
+        return;
+    }
+    let n = w * rows;
+    let (src, dst) = (&src[..n], &mut dst[..n]);
+    let chunk = rows_per_task(rows, threads);
+    dst.par_chunks_mut(w * chunk)
+        .enumerate()
+        .for_each(|(ci, out_rows)| {
+            for (ri, out) in out_rows.chunks_exact_mut(w).enumerate() {
+                let r = ci * chunk + ri;
+                out.fill(0.0);
+                for (j, &c) in k.taps.iter().enumerate() {
+                    let rr = (r + j).saturating_sub(k.radius).min(rows - 1);
+                    let s = &src[rr * w..rr * w + w];
+                    for (o, &v) in out.iter_mut().zip(s) {
+                        *o += v * c;
+                    }
+                }
+            }
+        });
+}
+
+/// Horizontal pass: `dst[x] = sum_k taps[k] * src[clamp(x + k - radius)]` on every row.
+pub(crate) fn horizontal(
+    src: &[f32],
+    dst: &mut [f32],
+    w: usize,
+    rows: usize,
+    k: &Kernel,
+    threads: usize,
+) {
+    if w == 0 || rows == 0 {
+        return;
+    }
+    let n = w * rows;
+    let (src, dst) = (&src[..n], &mut dst[..n]);
+    let chunk = rows_per_task(rows, threads);
+    let rad = k.radius;
+    dst.par_chunks_mut(w * chunk)
+        .zip(src.par_chunks(w * chunk))
+        .for_each(|(out_rows, in_rows)| {
+            let mut pad = vec![0f32; w + 2 * rad];
+            for (out, inp) in out_rows.chunks_exact_mut(w).zip(in_rows.chunks_exact(w)) {
+                let (first, last) = (inp[0], inp[w - 1]);
+                pad[..rad].fill(first);
+                pad[rad..rad + w].copy_from_slice(inp);
+                pad[rad + w..].fill(last);
+                out.fill(0.0);
+                for (j, &c) in k.taps.iter().enumerate() {
+                    let s = &pad[j..j + w];
+                    for (o, &v) in out.iter_mut().zip(s) {
+                        *o += v * c;
+                    }
+                }
+            }
+        });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Straightforward 2-D reference: vertical then horizontal, clamped indices, f32 sums in
+    /// tap order (what VLFeat's `vl_imconvcol_vf` computes).
+    fn reference(img: &[f32], w: usize, h: usize, k: &Kernel) -> Vec<f32> {
+        let r = k.radius as isize;
+        let mut tmp = vec![0f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let mut acc = 0f32;
+                for j in -r..=r {
+                    let yy = (y as isize + j).clamp(0, h as isize - 1) as usize;
+                    acc += img[yy * w + x] * k.taps[(j + r) as usize];
+                }
+                tmp[y * w + x] = acc;
+            }
+        }
+        let mut out = vec![0f32; w * h];
+        for y in 0..h {
+            for x in 0..w {
+                let mut acc = 0f32;
+                for j in -r..=r {
+                    let xx = (x as isize + j).clamp(0, w as isize - 1) as usize;
+                    acc += tmp[y * w + xx] * k.taps[(j + r) as usize];
+                }
+                out[y * w + x] = acc;
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn kernel_is_normalised_and_symmetric() {
+        for sigma in [0.3, 1.249, 1.6, 3.09] {
+            let k = Kernel::new(sigma);
+            assert_eq!(k.radius, ((4.0 * sigma).ceil() as usize).max(1));
+            let s: f32 = k.taps.iter().sum();
+            assert!((s - 1.0).abs() < 1e-5);
+            for i in 0..k.taps.len() {
+                assert_eq!(k.taps[i], k.taps[k.taps.len() - 1 - i]);
+            }
+        }
+    }
+
+    #[test]
+    fn separable_matches_reference_bitwise() {
+        let (w, h) = (37, 23);
+        let img: Vec<f32> = (0..w * h)
+            .map(|i| ((i * 7919) % 251) as f32 / 255.0)
+            .collect();
+        for threads in [1, 3] {
+            let k = Kernel::new(1.7);
+            let mut tmp = vec![0f32; w * h];
+            let mut out = vec![0f32; w * h];
+            vertical(&img, &mut tmp, w, h, &k, threads);
+            horizontal(&tmp, &mut out, w, h, &k, threads);
+            assert_eq!(out, reference(&img, w, h, &k));
+        }
+    }
+
+    #[test]
+    fn constant_image_stays_constant() {
+        let (w, h) = (5, 4);
+        let img = vec![0.5f32; w * h];
+        let k = Kernel::new(2.5);
+        let mut tmp = vec![0f32; w * h];
+        let mut out = vec![0f32; w * h];
+        vertical(&img, &mut tmp, w, h, &k, 1);
+        horizontal(&tmp, &mut out, w, h, &k, 1);
+        assert!(out.iter().all(|v| (v - 0.5).abs() < 1e-6));
+    }
+}
