@@ -1155,3 +1155,48 @@ fn binary_parsers_per_file_match_the_whole_model() {
         } == small_model()
     );
 }
+
+#[test]
+fn random_txt_mutations_never_panic() {
+    let t = encode_text_model(&small_model()).unwrap();
+    let mut state = 0x2545_F491_4F6C_DD1Du64;
+    let mut next = || {
+        state ^= state << 13;
+        state ^= state >> 7;
+        state ^= state << 17;
+        state
+    };
+    const ALPHABET: &[u8] = b"0123456789 -.e#\nxnaNinf";
+    let (mut ok, mut err) = (0, 0);
+    for _ in 0..3000 {
+        let mut files = [
+            t.cameras.clone().into_bytes(),
+            t.images.clone().into_bytes(),
+            t.points3d.clone().into_bytes(),
+        ];
+        let f = (next() % 3) as usize;
+        for _ in 0..1 + next() % 3 {
+            let i = (next() as usize) % files[f].len();
+            let c = ALPHABET[(next() as usize) % ALPHABET.len()];
+            match next() % 3 {
+                0 => files[f][i] = c,
+                1 => files[f].insert(i, c),
+                _ => {
+                    files[f].remove(i);
+                }
+            }
+        }
+        let [c, i, p] = files.map(|b| String::from_utf8(b).unwrap());
+        match parse_text_model(&c, &i, &p) {
+            Ok(r) => {
+                validate_reconstruction(&r).unwrap();
+                ok += 1;
+            }
+            Err(e) => {
+                assert!(e.to_string().contains(".txt: "), "{e}");
+                err += 1;
+            }
+        }
+    }
+    assert!(ok > 0 && err > 0, "ok {ok} err {err}");
+}
