@@ -66,4 +66,10 @@ pub enum DetectError {
         /// What was non-finite.
         what: &'static str,
     },
+    /// The view frustum could not be built (camera model cannot trace its image boundary).
+    #[error("frustum: {message}")]
+    Frustum {
+        /// The map crate's message.
+        message: String,
+    },
 }

@@ -13,9 +13,12 @@
 //!   circle of 3 σ_max with probability >= 98.9 %), floored by `min_radius_px`, clamped by
 //!   `max_radius_px`.
 
-use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Rotation3, Vector3};
+use mapdelta_geom::camera::Camera;
+use mapdelta_map::{Frustum, Map};
+use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Rotation3, Vector2, Vector3};
 
 use crate::error::DetectError;
+use crate::refine::CamFromWorld;
 
 /// A map point as the frame should see it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -226,6 +229,250 @@ impl RadiusMode {
             } => keypoint_sigma_px,
         }
     }
+}
+
+/// Projection parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ProjectionConfig {
+    /// Points closer than this along the optical axis are dropped, metres (> 0).
+    pub near_m: f64,
+    /// Points farther than this are dropped, metres (> `near_m`).
+    pub far_m: f64,
+    /// Keep points whose pixel lies up to this far outside the image (negative: require this
+    /// far inside), pixels. 0 keeps exactly the points that land in the image.
+    pub margin_px: f64,
+    /// Search radius rule.
+    pub radius: RadiusMode,
+    /// Apply the per-point visibility (viewing cone and distance range).
+    pub use_visibility: bool,
+    /// Extra angle allowed beyond the point's observed viewing cone, radians.
+    pub view_angle_slack_rad: f64,
+    /// Distance range widened to `[min / (1 + s), max · (1 + s)]`.
+    pub distance_slack_ratio: f64,
+}
+
+impl Default for ProjectionConfig {
+    fn default() -> Self {
+        ProjectionConfig {
+            near_m: 0.1,
+            far_m: 1000.0,
+            margin_px: 0.0,
+            radius: DEFAULT_RADIUS,
+            use_visibility: true,
+            view_angle_slack_rad: 20f64.to_radians(),
+            distance_slack_ratio: 0.5,
+        }
+    }
+}
+
+impl ProjectionConfig {
+    /// Checks ranges.
+    pub fn validate(&self) -> Result<(), DetectError> {
+        let bad = |field, value: f64, reason| DetectError::InvalidConfig {
+            field,
+            value: value.to_string(),
+            reason,
+        };
+        if !(self.near_m.is_finite() && self.near_m > 0.0) {
+            return Err(bad("ProjectionConfig::near_m", self.near_m, "must be > 0"));
+        }
+        if !(self.far_m.is_finite() && self.far_m > self.near_m) {
+            return Err(bad(
+                "ProjectionConfig::far_m",
+                self.far_m,
+                "must be > near_m",
+            ));
+        }
+        if !self.margin_px.is_finite() {
+            return Err(bad(
+                "ProjectionConfig::margin_px",
+                self.margin_px,
+                "must be finite",
+            ));
+        }
+        if !(self.view_angle_slack_rad.is_finite() && self.view_angle_slack_rad >= 0.0) {
+            return Err(bad(
+                "ProjectionConfig::view_angle_slack_rad",
+                self.view_angle_slack_rad,
+                "must be >= 0",
+            ));
+        }
+        if !(self.distance_slack_ratio.is_finite() && self.distance_slack_ratio >= 0.0) {
+            return Err(bad(
+                "ProjectionConfig::distance_slack_ratio",
+                self.distance_slack_ratio,
+                "must be >= 0",
+            ));
+        }
+        self.radius.validate()
+    }
+}
+
+/// Counts of what projection kept and dropped.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ProjectionStats {
+    /// Points returned by the frustum query (candidates).
+    pub candidates: u32,
+    /// Dropped: nearer than `near_m` or farther than `far_m` (or behind the camera).
+    pub depth_rejected: u32,
+    /// Dropped: pixel outside the image (with margin) or not projectable.
+    pub outside_image: u32,
+    /// Dropped: viewpoint outside the point's viewing cone (with slack).
+    pub view_angle_rejected: u32,
+    /// Dropped: viewpoint outside the point's distance range (with slack).
+    pub distance_rejected: u32,
+    /// Kept.
+    pub projected: u32,
+}
+
+/// Projected points and counters.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Projection {
+    /// The kept points, in map index order within each frustum range.
+    pub points: Vec<ProjectedPoint>,
+    /// Counters.
+    pub stats: ProjectionStats,
+}
+
+/// `cos(a + b)` from `cos a` (a in [0, π]) and `b >= 0`; `-1` once `a + b >= π` (so every
+/// direction passes the `cos θ >= cos(a + b)` test).
+fn cos_widened(cos_a: f64, b: f64) -> f64 {
+    let cos_a = cos_a.clamp(-1.0, 1.0);
+    if cos_a <= -b.cos() || b >= std::f64::consts::PI {
+        return -1.0;
+    }
+    let sin_a = (1.0 - cos_a * cos_a).max(0.0).sqrt();
+    cos_a * b.cos() - sin_a * b.sin()
+}
+
+/// Projects the map into a frame taken at `cam_from_world` with the given pose uncertainty.
+/// See [`project_map_with_covariance`].
+pub fn project_map<D: AsRef<[u8]>>(
+    map: &Map<D>,
+    camera: &Camera,
+    cam_from_world: &CamFromWorld,
+    uncertainty: &PoseUncertainty,
+    cfg: &ProjectionConfig,
+) -> Result<Vec<ProjectedPoint>, DetectError> {
+    let cov = PoseCovariance::from_uncertainty(uncertainty, &cam_from_world.rotation_matrix())?;
+    Ok(project_map_with_covariance(map, camera, cam_from_world, &cov, cfg)?.points)
+}
+
+/// Projects the map: frustum query on the map's index, then per point depth in
+/// `[near_m, far_m]`, pixel inside the image (with `margin_px`), viewpoint inside the point's
+/// viewing cone and distance range (with slack), and the search radius from `cov` (or fixed).
+pub fn project_map_with_covariance<D: AsRef<[u8]>>(
+    map: &Map<D>,
+    camera: &Camera,
+    cam_from_world: &CamFromWorld,
+    cov: &PoseCovariance,
+    cfg: &ProjectionConfig,
+) -> Result<Projection, DetectError> {
+    cfg.validate()?;
+    if !(cam_from_world.translation.iter().all(|v| v.is_finite())
+        && cam_from_world.rotation.coords.iter().all(|v| v.is_finite()))
+    {
+        return Err(DetectError::NonFinite {
+            what: "camera pose",
+        });
+    }
+    if !cov.cov.iter().all(|v| v.is_finite()) {
+        return Err(DetectError::NonFinite {
+            what: "pose covariance",
+        });
+    }
+    let frustum = Frustum::new(camera, cam_from_world, cfg.near_m, cfg.far_m).map_err(|e| {
+        DetectError::Frustum {
+            message: e.to_string(),
+        }
+    })?;
+    let positions = map.positions_enu_m();
+    let visibility = map.visibility();
+    let r = cam_from_world.rotation_matrix();
+    let r = r.matrix();
+    let t = cam_from_world.translation;
+    let center = cam_from_world.center_in_a();
+    let (w, h) = (f64::from(camera.width_px()), f64::from(camera.height_px()));
+    let m = cfg.margin_px;
+    let slack = cfg.view_angle_slack_rad;
+    let (dmin_scale, dmax_scale) = (
+        1.0 / (1.0 + cfg.distance_slack_ratio),
+        1.0 + cfg.distance_slack_ratio,
+    );
+    let kp_var = cfg.radius.keypoint_sigma_px().powi(2);
+    // Blocks of the pose covariance for Σ_pc = Σtt - Σtω[p]ᵀ× - [p]×Σωt + [p]×Σωω[p]ᵀ×.
+    let s_tt: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 0).into_owned();
+    let s_tw: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 3).into_owned();
+    let s_ww: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(3, 3).into_owned();
+    let mut out = Projection::default();
+    for range in map.query_frustum(&frustum) {
+        for i in range {
+            let (Some(p), Some(vis)) = (positions.get(i as usize), visibility.get(i as usize))
+            else {
+                continue;
+            };
+            out.stats.candidates += 1;
+            let pw = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+            let pc = r * pw + t;
+            if !(pc.z >= cfg.near_m && pc.z <= cfg.far_m) {
+                out.stats.depth_rejected += 1;
+                continue;
+            }
+            if cfg.use_visibility {
+                let to_cam = center - pw;
+                let dist = to_cam.norm();
+                if !(dist >= f64::from(vis.min_distance_m) * dmin_scale
+                    && dist <= f64::from(vis.max_distance_m) * dmax_scale)
+                {
+                    out.stats.distance_rejected += 1;
+                    continue;
+                }
+                let dir = Vector3::new(
+                    f64::from(vis.mean_view_dir_enu[0]),
+                    f64::from(vis.mean_view_dir_enu[1]),
+                    f64::from(vis.mean_view_dir_enu[2]),
+                );
+                let cos_theta = dir.dot(&to_cam) / dist;
+                let cos_min = cos_widened(f64::from(vis.cos_max_view_angle), slack);
+                if cos_theta.is_nan() || cos_theta < cos_min {
+                    out.stats.view_angle_rejected += 1;
+                    continue;
+                }
+            }
+            let Some((px, jac)) = camera.project_with_jacobian(&pc) else {
+                out.stats.outside_image += 1;
+                continue;
+            };
+            if !(px.x >= -m && px.x <= w + m && px.y >= -m && px.y <= h + m) {
+                out.stats.outside_image += 1;
+                continue;
+            }
+            let radius_px = cfg.radius.radius_px(|| {
+                let sk = skew(&pc);
+                let s_pc = s_tt - s_tw * sk.transpose() - sk * s_tw.transpose()
+                    + sk * s_ww * sk.transpose();
+                jac * s_pc * jac.transpose() + Matrix2::identity() * kp_var
+            });
+            out.points.push(ProjectedPoint {
+                map_index: i,
+                pixel_px: [px.x as f32, px.y as f32],
+                depth_m: pc.z as f32,
+                radius_px,
+            });
+        }
+    }
+    out.stats.projected = out.points.len() as u32;
+    Ok(out)
+}
+
+/// Pixel of a world point under `cam_from_world`, if it projects (a convenience for tests and
+/// tools).
+pub fn project_point(
+    camera: &Camera,
+    cam_from_world: &CamFromWorld,
+    point_in_world: &Vector3<f64>,
+) -> Option<Vector2<f64>> {
+    camera.project(&cam_from_world.transform_point(point_in_world))
 }
 
 #[cfg(test)]

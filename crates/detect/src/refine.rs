@@ -14,7 +14,8 @@
 //! more than `max_translation_change_m` / `max_rotation_change_rad`. Otherwise the prior is kept
 //! and [`Refinement::outcome`] says why.
 
-use nalgebra::{Matrix2x3, Matrix6, Rotation3, UnitQuaternion, Vector2, Vector3, Vector6};
+use mapdelta_geom::pose::{Camera as CameraFrame, Pose, World};
+use nalgebra::{Matrix2x3, Matrix6, UnitQuaternion, Vector2, Vector3, Vector6};
 
 use crate::error::DetectError;
 use crate::projection::{skew, PoseCovariance};
@@ -30,40 +31,24 @@ pub trait CameraProjection {
     ) -> Option<(Vector2<f64>, Matrix2x3<f64>)>;
 }
 
-/// A rigid pose camera <- world: `p_cam = rotation * p_world + translation`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CamFromWorld {
-    /// Rotation camera <- world.
-    pub rotation: UnitQuaternion<f64>,
-    /// Translation, metres (camera frame).
-    pub translation: Vector3<f64>,
+/// A camera pose, camera <- world (world = the map's ENU frame): `p_cam = R p_world + t`.
+pub type CamFromWorld = Pose<CameraFrame, World>;
+
+/// Applies the left perturbation `ξ = (δt, ω)` in the camera frame: `R' = Exp(ω) R`,
+/// `t' = Exp(ω) t + δt`, so `p_cam' = Exp(ω) p_cam + δt`.
+pub fn perturb_left(pose: &CamFromWorld, xi: &Vector6<f64>) -> CamFromWorld {
+    let dt = Vector3::new(xi[0], xi[1], xi[2]);
+    let w = Vector3::new(xi[3], xi[4], xi[5]);
+    let exp_w = UnitQuaternion::from_scaled_axis(w);
+    CamFromWorld::new(exp_w * pose.rotation, exp_w * pose.translation + dt)
 }
 
-impl CamFromWorld {
-    /// Transforms a world point into the camera frame.
-    pub fn transform(&self, point_in_world: &Vector3<f64>) -> Vector3<f64> {
-        self.rotation * point_in_world + self.translation
-    }
-
-    /// Camera centre in world coordinates, `-Rᵀ t`.
-    pub fn center_in_world(&self) -> Vector3<f64> {
-        -(self.rotation.inverse() * self.translation)
-    }
-
-    /// Applies the left perturbation `ξ = (δt, ω)`: `R' = Exp(ω) R`, `t' = Exp(ω) t + δt`.
-    pub fn perturbed(&self, xi: &Vector6<f64>) -> CamFromWorld {
-        let dt = Vector3::new(xi[0], xi[1], xi[2]);
-        let w = Vector3::new(xi[3], xi[4], xi[5]);
-        let exp_w = UnitQuaternion::from_scaled_axis(w);
-        CamFromWorld {
-            rotation: exp_w * self.rotation,
-            translation: exp_w * self.translation + dt,
-        }
-    }
-
-    /// Rotation matrix camera <- world.
-    pub fn rotation_matrix(&self) -> Rotation3<f64> {
-        self.rotation.to_rotation_matrix()
+impl CameraProjection for mapdelta_geom::camera::Camera {
+    fn project_with_jacobian(
+        &self,
+        point_in_cam: &Vector3<f64>,
+    ) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
+        mapdelta_geom::camera::Camera::project_with_jacobian(self, point_in_cam)
     }
 }
 
@@ -229,7 +214,7 @@ fn residual_sq<C: CameraProjection>(
     pose: &CamFromWorld,
     c: &Correspondence,
 ) -> Option<f64> {
-    let p = pose.transform(&c.point_in_world);
+    let p = pose.transform_point(&c.point_in_world);
     camera
         .project_with_jacobian(&p)
         .map(|(px, _)| (c.pixel_px - px).norm_squared())
@@ -276,7 +261,7 @@ fn normal_equations<C: CameraProjection>(
     let mut n = 0;
     for i in idx {
         let Some(c) = corr.get(i) else { continue };
-        let p = pose.transform(&c.point_in_world);
+        let p = pose.transform_point(&c.point_in_world);
         let Some((px, jp)) = camera.project_with_jacobian(&p) else {
             continue;
         };
@@ -311,7 +296,7 @@ fn levenberg_marquardt<C: CameraProjection>(
             damped[(k, k)] += lambda * (h[(k, k)] + 1e-9);
         }
         let step = damped.cholesky()?.solve(&g);
-        let candidate = pose.perturbed(&step);
+        let candidate = perturb_left(&pose, &step);
         let (h2, g2, sse2, n2) = normal_equations(camera, &candidate, corr, idx.iter().copied());
         if n2 == idx.len() && sse2 <= sse {
             pose = candidate;
@@ -461,7 +446,7 @@ pub fn refine_pose<C: CameraProjection>(
         };
         return Ok(out);
     }
-    let dc = (pose.center_in_world() - prior.center_in_world()).norm();
+    let dc = (pose.center_in_a() - prior.center_in_a()).norm();
     let drot = pose.rotation.angle_to(&prior.rotation);
     if !(dc <= cfg.max_translation_change_m && drot <= cfg.max_rotation_change_rad) {
         out.outcome = RefineOutcome::TooLargeChange {
@@ -489,6 +474,7 @@ pub fn refine_pose<C: CameraProjection>(
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use nalgebra::Rotation3;
 
     /// Ideal pinhole, for tests independent of `mapdelta-geom`.
     pub(crate) struct Pinhole {
@@ -544,10 +530,7 @@ pub(crate) mod tests {
         let r_wc = UnitQuaternion::from_rotation_matrix(&world_from_cam);
         let c = Vector3::new(0.0, -5.0, 2.0);
         let r_cw = r_wc.inverse();
-        let pose = CamFromWorld {
-            rotation: r_cw,
-            translation: -(r_cw * c),
-        };
+        let pose = CamFromWorld::new(r_cw, -(r_cw * c));
         let pts = (0..n)
             .map(|_| {
                 Vector3::new(
@@ -571,7 +554,7 @@ pub(crate) mod tests {
         let (truth, pts) = scene(&mut rng, 400);
         let mut corr = Vec::new();
         for (i, p) in pts.iter().enumerate() {
-            let Some((px, _)) = cam.project_with_jacobian(&truth.transform(p)) else {
+            let Some((px, _)) = cam.project_with_jacobian(&truth.transform_point(p)) else {
                 continue;
             };
             let noisy = if i % 3 == 0 {
@@ -587,12 +570,12 @@ pub(crate) mod tests {
         }
         assert!(corr.len() > 300);
         let xi = Vector6::new(0.03, -0.02, 0.02, 0.004, -0.003, 0.003);
-        let prior = truth.perturbed(&xi);
+        let prior = perturb_left(&truth, &xi);
         let r = refine_pose(&cam, &prior, &corr, &RefineConfig::default()).expect("ok");
         assert!(r.accepted, "{:?}", r.outcome);
-        let dc = (r.pose.center_in_world() - truth.center_in_world()).norm();
+        let dc = (r.pose.center_in_a() - truth.center_in_a()).norm();
         let da = r.pose.rotation.angle_to(&truth.rotation).to_degrees();
-        let dc0 = (prior.center_in_world() - truth.center_in_world()).norm();
+        let dc0 = (prior.center_in_a() - truth.center_in_a()).norm();
         assert!(
             dc < 0.01 && dc < dc0 / 3.0,
             "centre error {dc} m (prior {dc0})"
@@ -619,7 +602,7 @@ pub(crate) mod tests {
         let corr: Vec<Correspondence> = pts
             .iter()
             .filter_map(|p| {
-                cam.project_with_jacobian(&truth.transform(p))
+                cam.project_with_jacobian(&truth.transform_point(p))
                     .map(|(px, _)| Correspondence {
                         point_in_world: *p,
                         pixel_px: px + Vector2::new(rng.normal() * 0.5, rng.normal() * 0.5),
@@ -627,7 +610,7 @@ pub(crate) mod tests {
             })
             .collect();
         let r = refine_pose(&cam, &truth, &corr, &RefineConfig::default()).expect("ok");
-        let dc = (r.pose.center_in_world() - truth.center_in_world()).norm();
+        let dc = (r.pose.center_in_a() - truth.center_in_a()).norm();
         assert!(dc < 0.005, "{dc}");
         assert!(r.reprojection_rmse_px <= r.prior_rmse_px + 1e-12 || !r.accepted);
     }
