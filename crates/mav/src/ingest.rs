@@ -1,0 +1,567 @@
+//! Telemetry state: feeds [`StampedMessage`]s into the clock, the pose buffer and the trigger
+//! table, and pairs frames with poses.
+//!
+//! Time handling per message:
+//! * UNIX-stamped fields (`time_usec` >= 1e15, `time_utc`) are used as they are.
+//! * Boot-stamped fields are mapped with the [`ClockSync`] offset. While no offset is known (start
+//!   of a stream, or after a vehicle reboot), boot-stamped samples wait in a bounded queue
+//!   ([`IngestConfig::max_pending`]) and are replayed once an offset arrives; overflow is counted.
+//! * A reboot (boot time going backwards) also clears the trigger table: image sequence numbers
+//!   restart with the autopilot.
+//!
+//! ATTITUDE is a fallback: it is used only when no ATTITUDE_QUATERNION arrived within
+//! [`IngestConfig::attitude_quaternion_timeout_us`] (vehicle time).
+
+use std::collections::{BTreeMap, VecDeque};
+use std::path::{Path, PathBuf};
+
+use mapdelta_geom::geodesy::Geodetic;
+use serde::{Deserialize, Serialize};
+
+use crate::buffer::{AltitudeSource, PoseBuffer, PoseBufferConfig, PoseReject, VehiclePose};
+use crate::clock::{BootObservation, ClockConfig, ClockSync, TimeSource};
+use crate::message::{
+    telemetry_from_message, GpsRaw, Heartbeat, SourceFilter, StampedMessage, Telemetry, VehicleTime,
+};
+use crate::rig::{CameraPose, RigConfig};
+
+/// Which message gives the vehicle position.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PositionSource {
+    /// GLOBAL_POSITION_INT (the autopilot's fused estimate; AMSL altitude).
+    #[default]
+    GlobalPositionInt,
+    /// GPS_RAW_INT (the receiver's solution; `alt_ellipsoid` when present).
+    GpsRawInt,
+}
+
+/// Settings of the telemetry state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct IngestConfig {
+    /// Accept only this sender.
+    pub filter: SourceFilter,
+    /// Clock offset estimation.
+    pub clock: ClockConfig,
+    /// Pose buffer.
+    pub pose_buffer: PoseBufferConfig,
+    /// Position source.
+    pub position_source: PositionSource,
+    /// Boot-stamped samples held while no clock offset is known.
+    pub max_pending: usize,
+    /// Triggers remembered (by sequence number).
+    pub max_triggers: usize,
+    /// ATTITUDE is used when no ATTITUDE_QUATERNION came within this, µs.
+    pub attitude_quaternion_timeout_us: u64,
+}
+
+impl Default for IngestConfig {
+    fn default() -> Self {
+        Self {
+            filter: SourceFilter {
+                system_id: Some(1),
+                component_id: Some(1),
+            },
+            clock: ClockConfig::default(),
+            pose_buffer: PoseBufferConfig::default(),
+            position_source: PositionSource::GlobalPositionInt,
+            max_pending: 1024,
+            max_triggers: 4096,
+            attitude_quaternion_timeout_us: 500_000,
+        }
+    }
+}
+
+/// Invalid [`IngestConfig`].
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum IngestConfigError {
+    /// Clock section.
+    #[error(transparent)]
+    Clock(#[from] crate::clock::ClockConfigError),
+    /// Pose buffer section.
+    #[error(transparent)]
+    PoseBuffer(#[from] crate::buffer::PoseBufferConfigError),
+    /// A bound is zero.
+    #[error("ingest.{field} must be at least 1")]
+    ZeroBound {
+        /// Field.
+        field: &'static str,
+    },
+}
+
+impl IngestConfig {
+    /// Check every section.
+    pub fn validate(&self) -> Result<(), IngestConfigError> {
+        self.clock.validate()?;
+        self.pose_buffer.validate()?;
+        if self.max_pending == 0 {
+            return Err(IngestConfigError::ZeroBound {
+                field: "max_pending",
+            });
+        }
+        if self.max_triggers == 0 {
+            return Err(IngestConfigError::ZeroBound {
+                field: "max_triggers",
+            });
+        }
+        Ok(())
+    }
+}
+
+/// Counters of the telemetry state.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct IngestStats {
+    /// Messages handed in.
+    pub messages: u64,
+    /// Dropped by the system/component filter.
+    pub filtered: u64,
+    /// Messages of the dialect mapdelta does not use.
+    pub ignored: u64,
+    /// Used messages that failed checks (bad quaternion, non-finite value).
+    pub invalid: u64,
+    /// HEARTBEATs.
+    pub heartbeats: u64,
+    /// ATTITUDE samples skipped because ATTITUDE_QUATERNION is flowing.
+    pub attitude_euler_skipped: u64,
+    /// ATTITUDE samples used as the fallback.
+    pub attitude_euler_used: u64,
+    /// ODOMETRY messages (decoded, not used for the pose).
+    pub odometry: u64,
+    /// LOCAL_POSITION_NED messages (decoded, not used for the pose).
+    pub local_position_ned: u64,
+    /// CAMERA_TRIGGERs.
+    pub triggers: u64,
+    /// CAMERA_IMAGE_CAPTURED messages.
+    pub images_captured: u64,
+    /// TIMESYNC requests from the vehicle.
+    pub timesync_requests: u64,
+    /// Samples that waited for a clock offset.
+    pub pending_queued: u64,
+    /// Waiting samples dropped (queue full).
+    pub pending_dropped: u64,
+    /// Vehicle reboots.
+    pub reboots: u64,
+}
+
+/// A boot-stamped sample waiting for a clock offset.
+#[derive(Debug, Clone)]
+struct Pending {
+    boot_us: u64,
+    telemetry: Telemetry,
+}
+
+/// A frame paired with a pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairedFrame {
+    /// Image sequence number.
+    pub seq: u32,
+    /// Exposure time (trigger + rig time offset), UNIX µs.
+    pub exposure_time_us: u64,
+    /// Vehicle pose at exposure.
+    pub vehicle: VehiclePose,
+    /// Camera pose at exposure.
+    pub camera: CameraPose,
+    /// Which height the position used (goes into each detection's metadata).
+    pub altitude_source: AltitudeSource,
+    /// Where the time offset came from (`None` when the trigger time was already UNIX).
+    pub time_source: Option<TimeSource>,
+}
+
+/// Clock, pose buffer and trigger table fed from a message stream.
+#[derive(Debug, Clone)]
+pub struct TelemetryState {
+    cfg: IngestConfig,
+    clock: ClockSync,
+    buffer: PoseBuffer,
+    pending: VecDeque<Pending>,
+    /// seq -> exposure time as received (UNIX or boot µs mapped later).
+    triggers: BTreeMap<u32, VehicleTime>,
+    last_quaternion_boot_us: Option<u64>,
+    last_heartbeat: Option<Heartbeat>,
+    stats: IngestStats,
+}
+
+impl TelemetryState {
+    /// New state for a map whose ENU origin is `origin`. Call [`IngestConfig::validate`] first.
+    pub fn new(cfg: IngestConfig, origin: Geodetic) -> Self {
+        Self {
+            clock: ClockSync::new(cfg.clock.clone()),
+            buffer: PoseBuffer::new(cfg.pose_buffer.clone(), origin),
+            pending: VecDeque::new(),
+            triggers: BTreeMap::new(),
+            last_quaternion_boot_us: None,
+            last_heartbeat: None,
+            stats: IngestStats::default(),
+            cfg,
+        }
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> IngestStats {
+        self.stats
+    }
+
+    /// The clock estimator.
+    pub fn clock(&self) -> &ClockSync {
+        &self.clock
+    }
+
+    /// The pose buffer.
+    pub fn buffer(&self) -> &PoseBuffer {
+        &self.buffer
+    }
+
+    /// The last HEARTBEAT.
+    pub fn last_heartbeat(&self) -> Option<Heartbeat> {
+        self.last_heartbeat
+    }
+
+    /// Feed one message.
+    pub fn handle(&mut self, m: &StampedMessage) {
+        self.stats.messages += 1;
+        if !self.cfg.filter.accepts(&m.header) {
+            self.stats.filtered += 1;
+            return;
+        }
+        let telemetry = match telemetry_from_message(&m.message) {
+            Ok(Some(t)) => t,
+            Ok(None) => {
+                self.stats.ignored += 1;
+                return;
+            }
+            Err(e) => {
+                self.stats.invalid += 1;
+                tracing::debug!(error = %e, "invalid telemetry");
+                return;
+            }
+        };
+        self.handle_telemetry(m.recv_unix_us, telemetry);
+    }
+
+    /// Feed one decoded message received at `recv_unix_us` (companion clock).
+    pub fn handle_telemetry(&mut self, recv_unix_us: u64, t: Telemetry) {
+        match t {
+            Telemetry::SystemTime {
+                time_unix_us,
+                time_boot_ms,
+            } => {
+                let obs = self.clock.on_system_time(time_unix_us, time_boot_ms);
+                self.after_boot_observation(obs);
+                self.flush_pending();
+            }
+            Telemetry::Timesync { tc1_ns, ts1_ns } => {
+                if tc1_ns == 0 {
+                    self.stats.timesync_requests += 1;
+                } else {
+                    let recv_ns = i64::try_from(recv_unix_us)
+                        .unwrap_or(i64::MAX)
+                        .saturating_mul(1000);
+                    let reboots = self.clock.stats().reboots;
+                    self.clock.on_timesync_response(tc1_ns, ts1_ns, recv_ns);
+                    if self.clock.stats().reboots > reboots {
+                        self.after_boot_observation(BootObservation::Reboot);
+                    }
+                    self.flush_pending();
+                }
+            }
+            Telemetry::Heartbeat(h) => {
+                self.stats.heartbeats += 1;
+                self.last_heartbeat = Some(h);
+            }
+            Telemetry::Odometry(_) => self.stats.odometry += 1,
+            Telemetry::LocalPositionNed(_) => self.stats.local_position_ned += 1,
+            other => self.timed_sample(recv_unix_us, other),
+        }
+    }
+
+    fn after_boot_observation(&mut self, obs: BootObservation) {
+        if obs == BootObservation::Reboot {
+            self.stats.reboots += 1;
+            self.triggers.clear();
+            self.pending.clear();
+            self.last_quaternion_boot_us = None;
+            tracing::warn!("vehicle reboot detected: clock offset and trigger table reset");
+        }
+    }
+
+    fn sample_time(t: &Telemetry) -> Option<VehicleTime> {
+        match t {
+            Telemetry::Attitude(a) => Some(a.time),
+            Telemetry::GlobalPosition(p) => Some(p.time),
+            Telemetry::GpsRaw(g) => Some(g.time),
+            Telemetry::CameraTrigger(c) => Some(c.time),
+            Telemetry::CameraImageCaptured(c) => Some(c.time),
+            _ => None,
+        }
+    }
+
+    fn timed_sample(&mut self, recv_unix_us: u64, t: Telemetry) {
+        let Some(time) = Self::sample_time(&t) else {
+            return;
+        };
+        match time {
+            VehicleTime::UnixUs(unix) => self.apply(unix, None, t),
+            VehicleTime::BootUs(boot_us) => {
+                let obs = self.clock.observe_boot_ms(boot_us / 1000);
+                self.after_boot_observation(obs);
+                self.clock.on_receive_stamp(recv_unix_us, boot_us / 1000);
+                // Triggers keep their boot stamp: they are mapped when paired.
+                if let Telemetry::CameraTrigger(c) = &t {
+                    self.stats.triggers += 1;
+                    self.remember_trigger(c.seq, c.time);
+                    return;
+                }
+                match self.clock.unix_from_boot_us(boot_us) {
+                    Some((unix, _)) => {
+                        self.flush_pending();
+                        self.apply(unix, Some(boot_us), t);
+                    }
+                    None => {
+                        self.stats.pending_queued += 1;
+                        if self.pending.len() >= self.cfg.max_pending {
+                            self.pending.pop_front();
+                            self.stats.pending_dropped += 1;
+                        }
+                        self.pending.push_back(Pending {
+                            boot_us,
+                            telemetry: t,
+                        });
+                    }
+                }
+            }
+        }
+    }
+
+    fn flush_pending(&mut self) {
+        if self.pending.is_empty() || self.clock.offset().is_none() {
+            return;
+        }
+        while let Some(p) = self.pending.pop_front() {
+            if let Some((unix, _)) = self.clock.unix_from_boot_us(p.boot_us) {
+                self.apply(unix, Some(p.boot_us), p.telemetry);
+            }
+        }
+    }
+
+    fn remember_trigger(&mut self, seq: u32, time: VehicleTime) {
+        self.triggers.insert(seq, time);
+        while self.triggers.len() > self.cfg.max_triggers {
+            self.triggers.pop_first();
+        }
+    }
+
+    /// Apply a sample at UNIX time `unix_us` (`boot_us` when it was boot-stamped).
+    fn apply(&mut self, unix_us: u64, boot_us: Option<u64>, t: Telemetry) {
+        match t {
+            Telemetry::Attitude(a) => {
+                if a.from_euler {
+                    let quat_recent = match (self.last_quaternion_boot_us, boot_us) {
+                        (Some(q), Some(b)) => {
+                            b.abs_diff(q) <= self.cfg.attitude_quaternion_timeout_us
+                        }
+                        _ => false,
+                    };
+                    if quat_recent {
+                        self.stats.attitude_euler_skipped += 1;
+                        return;
+                    }
+                    self.stats.attitude_euler_used += 1;
+                } else if let Some(b) = boot_us {
+                    self.last_quaternion_boot_us =
+                        Some(self.last_quaternion_boot_us.map_or(b, |q| q.max(b)));
+                }
+                self.buffer.push_attitude(unix_us, a.q_ned_from_body);
+            }
+            Telemetry::GlobalPosition(p)
+                if self.cfg.position_source == PositionSource::GlobalPositionInt =>
+            {
+                self.buffer
+                    .push_position_amsl(unix_us, p.lat_deg, p.lon_deg, p.alt_amsl_m);
+            }
+            Telemetry::GpsRaw(g) => self.apply_gps(unix_us, &g),
+            Telemetry::CameraTrigger(c) => {
+                self.stats.triggers += 1;
+                self.remember_trigger(c.seq, VehicleTime::UnixUs(unix_us));
+            }
+            Telemetry::CameraImageCaptured(c) => {
+                self.stats.images_captured += 1;
+                if c.success {
+                    if let Ok(seq) = u32::try_from(c.image_index) {
+                        // CAMERA_TRIGGER wins when both report the same image.
+                        self.triggers
+                            .entry(seq)
+                            .or_insert(VehicleTime::UnixUs(unix_us));
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+
+    fn apply_gps(&mut self, unix_us: u64, g: &GpsRaw) {
+        let separation = g.alt_ellipsoid_m.map(|e| e - g.alt_amsl_m);
+        self.buffer
+            .push_fix(unix_us, g.instance, g.fix, g.h_acc_m, g.v_acc_m, separation);
+        if self.cfg.position_source == PositionSource::GpsRawInt && g.instance == 0 {
+            match g.alt_ellipsoid_m {
+                Some(h) => self.buffer.push_position_ellipsoidal(
+                    unix_us,
+                    g.lat_deg,
+                    g.lon_deg,
+                    h,
+                    AltitudeSource::GnssEllipsoid,
+                ),
+                None => self
+                    .buffer
+                    .push_position_amsl(unix_us, g.lat_deg, g.lon_deg, g.alt_amsl_m),
+            }
+        }
+    }
+
+    /// Exposure time (UNIX µs) of the frame with this image sequence number, from the trigger
+    /// table (CAMERA_TRIGGER, else CAMERA_IMAGE_CAPTURED), without the rig offset.
+    pub fn trigger_time_us(&self, seq: u32) -> Result<(u64, Option<TimeSource>), PoseReject> {
+        match self.triggers.get(&seq) {
+            None => Err(PoseReject::TriggerNotSeen { seq }),
+            Some(VehicleTime::UnixUs(u)) => Ok((*u, None)),
+            Some(VehicleTime::BootUs(b)) => self
+                .clock
+                .unix_from_boot_us(*b)
+                .map(|(u, s)| (u, Some(s)))
+                .ok_or(PoseReject::NoClock),
+        }
+    }
+
+    /// Pair the frame with image sequence `seq` via its trigger.
+    pub fn pair_trigger(&self, seq: u32, rig: &RigConfig) -> Result<PairedFrame, PoseReject> {
+        let (t, source) = self.trigger_time_us(seq)?;
+        self.pair_at(seq, t, source, rig)
+    }
+
+    /// Pair a frame whose trigger time is known (a `frames.csv` row: UNIX µs, or a boot time
+    /// below 1e15 that is mapped with the clock).
+    pub fn pair_frame(
+        &self,
+        seq: u32,
+        time_usec: u64,
+        rig: &RigConfig,
+    ) -> Result<PairedFrame, PoseReject> {
+        match VehicleTime::from_time_usec(time_usec) {
+            VehicleTime::UnixUs(u) => self.pair_at(seq, u, None, rig),
+            VehicleTime::BootUs(b) => {
+                let (u, s) = self.clock.unix_from_boot_us(b).ok_or(PoseReject::NoClock)?;
+                self.pair_at(seq, u, Some(s), rig)
+            }
+        }
+    }
+
+    fn pair_at(
+        &self,
+        seq: u32,
+        trigger_us: u64,
+        time_source: Option<TimeSource>,
+        rig: &RigConfig,
+    ) -> Result<PairedFrame, PoseReject> {
+        let exposure_time_us = rig
+            .exposure_time_us(trigger_us)
+            .ok_or(PoseReject::NoClock)?;
+        let vehicle = self.buffer.pose_at(exposure_time_us)?;
+        Ok(PairedFrame {
+            seq,
+            exposure_time_us,
+            camera: rig.camera_pose(&vehicle),
+            altitude_source: vehicle.altitude_source,
+            vehicle,
+            time_source,
+        })
+    }
+}
+
+/// One row of a recorded flight's `frames.csv` (`seq,time_usec,filename`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct FrameRow {
+    /// Image sequence number (= CAMERA_TRIGGER seq).
+    pub seq: u32,
+    /// Exposure (trigger) time, UNIX µs.
+    pub time_usec: u64,
+    /// Image path relative to the flight directory.
+    pub filename: String,
+}
+
+/// A malformed `frames.csv`.
+#[derive(Debug, thiserror::Error)]
+pub enum FramesCsvError {
+    /// Reading failed.
+    #[error("{path}: cannot read: {source}")]
+    Io {
+        /// File.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// A line is malformed.
+    #[error("{path}:{line}: {reason}")]
+    Line {
+        /// File.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// Read `frames.csv` (header `seq,time_usec,filename`).
+pub fn read_frames_csv(path: &Path) -> Result<Vec<FrameRow>, FramesCsvError> {
+    let text = std::fs::read_to_string(path).map_err(|source| FramesCsvError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    parse_frames_csv(&text, path)
+}
+
+/// Parse `frames.csv` text; `path` names it in errors.
+pub fn parse_frames_csv(text: &str, path: &Path) -> Result<Vec<FrameRow>, FramesCsvError> {
+    let err = |line: usize, reason: String| FramesCsvError::Line {
+        path: path.to_path_buf(),
+        line,
+        reason,
+    };
+    let mut rows = Vec::new();
+    let mut lines = text.lines().enumerate();
+    match lines.next() {
+        Some((_, h)) if h.trim() == "seq,time_usec,filename" => {}
+        Some((_, h)) => {
+            return Err(err(
+                1,
+                format!("expected header seq,time_usec,filename, got {h:?}"),
+            ))
+        }
+        None => return Err(err(1, "empty file".into())),
+    }
+    for (i, line) in lines {
+        let n = i + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let mut f = line.splitn(3, ',');
+        let (Some(seq), Some(t), Some(name)) = (f.next(), f.next(), f.next()) else {
+            return Err(err(n, format!("expected 3 fields, got {line:?}")));
+        };
+        let seq = seq
+            .trim()
+            .parse::<u32>()
+            .map_err(|e| err(n, format!("seq {seq:?}: {e}")))?;
+        let time_usec = t
+            .trim()
+            .parse::<u64>()
+            .map_err(|e| err(n, format!("time_usec {t:?}: {e}")))?;
+        rows.push(FrameRow {
+            seq,
+            time_usec,
+            filename: name.trim().to_string(),
+        });
+    }
+    Ok(rows)
+}
