@@ -109,14 +109,35 @@ pub fn pixel_covariance(
     j * cov.cov * j.transpose() + Matrix2::identity() * (keypoint_sigma_px * keypoint_sigma_px)
 }
 
-/// Largest eigenvalue of a symmetric 2x2 matrix (>= 0 for a PSD input; clamped at 0).
+/// [`pixel_covariance`] from the 3x3 blocks of the pose covariance (`Σtt`, `Σtω`, `Σωω`):
+/// `Σ_pc = Σtt - Σtω[p]×ᵀ - [p]×Σωt + [p]×Σωω[p]×ᵀ` (fewer operations than the 2x6 product).
+fn pixel_covariance_blocks(
+    pc: &Vector3<f64>,
+    jac: &Matrix2x3<f64>,
+    s_tt: &Matrix3<f64>,
+    s_tw: &Matrix3<f64>,
+    s_ww: &Matrix3<f64>,
+    kp_var: f64,
+) -> Matrix2<f64> {
+    let sk = skew(pc);
+    let s_pc = s_tt - s_tw * sk.transpose() - sk * s_tw.transpose() + sk * s_ww * sk.transpose();
+    jac * s_pc * jac.transpose() + Matrix2::identity() * kp_var
+}
+
+/// Largest eigenvalue of a symmetric 2x2 matrix (clamped at 0; NaN for NaN input).
 pub fn largest_eigenvalue_sym2(m: &Matrix2<f64>) -> f64 {
     let a = m[(0, 0)];
     let d = m[(1, 1)];
     let b = 0.5 * (m[(0, 1)] + m[(1, 0)]);
     let half_tr = 0.5 * (a + d);
     let half_diff = 0.5 * (a - d);
-    (half_tr + (half_diff * half_diff + b * b).sqrt()).max(0.0)
+    let l = half_tr + (half_diff * half_diff + b * b).sqrt();
+    // Keep NaN visible (f64::max would turn it into 0).
+    if l.is_nan() {
+        l
+    } else {
+        l.max(0.0)
+    }
 }
 
 /// How the search radius of a projected point is chosen.
@@ -447,12 +468,9 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
                 out.stats.outside_image += 1;
                 continue;
             }
-            let radius_px = cfg.radius.radius_px(|| {
-                let sk = skew(&pc);
-                let s_pc = s_tt - s_tw * sk.transpose() - sk * s_tw.transpose()
-                    + sk * s_ww * sk.transpose();
-                jac * s_pc * jac.transpose() + Matrix2::identity() * kp_var
-            });
+            let radius_px = cfg
+                .radius
+                .radius_px(|| pixel_covariance_blocks(&pc, &jac, &s_tt, &s_tw, &s_ww, kp_var));
             out.points.push(ProjectedPoint {
                 map_index: i,
                 pixel_px: [px.x as f32, px.y as f32],
@@ -478,6 +496,149 @@ pub fn project_point(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::refine::perturb_left;
+    use mapdelta_geom::camera::CameraModel;
+    use nalgebra::{UnitQuaternion, Vector6};
+
+    fn fixture_camera() -> Camera {
+        Camera::new(
+            CameraModel::SimpleRadial,
+            1280,
+            720,
+            vec![1000.0, 641.3, 358.7, -0.035],
+        )
+        .expect("camera")
+    }
+
+    struct Gauss(u64);
+    impl Gauss {
+        fn uniform(&mut self) -> f64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
+        }
+        fn normal(&mut self) -> f64 {
+            let u1 = self.uniform().max(1e-300);
+            (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * self.uniform()).cos()
+        }
+    }
+
+    /// Monte Carlo: perturb the camera centre in ENU and the attitude in the camera frame the
+    /// way the fixture's CDGNSS error is drawn, project with the camera model only, and compare
+    /// the sample pixel covariance with the linearised one.
+    #[test]
+    fn pixel_covariance_matches_monte_carlo() {
+        let cam = fixture_camera();
+        let pose = CamFromWorld::new(
+            UnitQuaternion::from_euler_angles(-2.1, 0.3, 0.8),
+            Vector3::new(0.4, -0.2, 3.0),
+        );
+        let center = pose.center_in_a();
+        let unc = PoseUncertainty {
+            sigma_position_enu_m: [0.02, 0.03, 0.01],
+            sigma_attitude_rad: 0.2f64.to_radians(),
+        };
+        let cov = PoseCovariance::from_uncertainty(&unc, &pose.rotation_matrix()).expect("cov");
+        let mut g = Gauss(3);
+        // Points at 2-6 m depth, centre and corner of the image.
+        for pixel in [[640.0, 360.0], [60.0, 50.0], [1200.0, 650.0]] {
+            for depth in [2.0, 6.0] {
+                let ray = cam
+                    .unproject(&Vector2::new(pixel[0], pixel[1]))
+                    .expect("ray");
+                let pc = ray * depth;
+                let pw = pose.inverse().transform_point(&pc);
+                let (px0, jac) = cam.project_with_jacobian(&pc).expect("proj");
+                let want = pixel_covariance(&pc, &jac, &cov, 0.0);
+                let n = 20_000;
+                let mut sum = Matrix2::zeros();
+                for _ in 0..n {
+                    let dc = Vector3::new(
+                        g.normal() * unc.sigma_position_enu_m[0],
+                        g.normal() * unc.sigma_position_enu_m[1],
+                        g.normal() * unc.sigma_position_enu_m[2],
+                    );
+                    let w =
+                        Vector3::new(g.normal(), g.normal(), g.normal()) * unc.sigma_attitude_rad;
+                    let rot = UnitQuaternion::from_scaled_axis(w) * pose.rotation;
+                    let p = CamFromWorld::new(rot, -(rot * (center + dc)));
+                    let d = cam.project(&p.transform_point(&pw)).expect("proj") - px0;
+                    sum += d * d.transpose();
+                }
+                let got = sum / n as f64;
+                let lam_want = largest_eigenvalue_sym2(&want);
+                let lam_got = largest_eigenvalue_sym2(&got);
+                assert!(
+                    (lam_got / lam_want - 1.0).abs() < 0.05,
+                    "pixel {pixel:?} depth {depth}: MC {lam_got} vs linear {lam_want}"
+                );
+                for k in 0..4 {
+                    assert!(
+                        (got[k] - want[k]).abs() < 0.06 * lam_want,
+                        "{got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn block_formula_equals_full_product_for_a_correlated_covariance() {
+        let mut g = Gauss(8);
+        let a = Matrix6::from_fn(|_, _| g.normal() * 0.01);
+        let cov = PoseCovariance {
+            cov: a * a.transpose(),
+        };
+        let cam = fixture_camera();
+        let pc = Vector3::new(0.7, -0.4, 3.2);
+        let (_, jac) = cam.project_with_jacobian(&pc).expect("proj");
+        let full = pixel_covariance(&pc, &jac, &cov, 1.5);
+        let blocks = pixel_covariance_blocks(
+            &pc,
+            &jac,
+            &cov.cov.fixed_view::<3, 3>(0, 0).into_owned(),
+            &cov.cov.fixed_view::<3, 3>(0, 3).into_owned(),
+            &cov.cov.fixed_view::<3, 3>(3, 3).into_owned(),
+            2.25,
+        );
+        assert!(
+            (full - blocks).norm() < 1e-9 * full.norm(),
+            "{full} vs {blocks}"
+        );
+        // And the covariance parameterisation agrees with `perturb_left` to first order.
+        let pose = CamFromWorld::new(UnitQuaternion::identity(), Vector3::zeros());
+        let xi = Vector6::new(1e-6, -2e-6, 3e-6, 1e-6, 2e-6, -1e-6);
+        let moved = perturb_left(&pose, &xi).transform_point(&pc);
+        let lin =
+            pc + Vector3::new(xi[0], xi[1], xi[2]) - skew(&pc) * Vector3::new(xi[3], xi[4], xi[5]);
+        assert!((moved - lin).norm() < 1e-11);
+    }
+
+    #[test]
+    fn widened_cone_and_radius_rules() {
+        // 30 deg cone + 20 deg slack = 50 deg.
+        let c = cos_widened(30f64.to_radians().cos(), 20f64.to_radians());
+        assert!((c - 50f64.to_radians().cos()).abs() < 1e-12);
+        assert_eq!(
+            cos_widened(170f64.to_radians().cos(), 20f64.to_radians()),
+            -1.0
+        );
+        let m = DEFAULT_RADIUS;
+        assert_eq!(m.radius_px(|| Matrix2::identity() * 0.01), 4.0, "floor");
+        assert_eq!(m.radius_px(|| Matrix2::identity() * 1e6), 48.0, "clamp");
+        assert_eq!(
+            m.radius_px(|| Matrix2::identity() * f64::NAN),
+            48.0,
+            "NaN -> wide"
+        );
+        assert!((m.radius_px(|| Matrix2::new(25.0, 0.0, 0.0, 4.0)) - 15.0).abs() < 1e-6);
+        assert_eq!(
+            RadiusMode::Fixed { radius_px: 2.5 }.radius_px(|| Matrix2::identity()),
+            2.5
+        );
+    }
 
     #[test]
     fn eigenvalue_matches_closed_forms() {
