@@ -296,6 +296,15 @@ impl TelemetryState {
         }
     }
 
+    fn carries_message_time(t: &Telemetry) -> bool {
+        matches!(
+            t,
+            Telemetry::Attitude(_)
+                | Telemetry::GlobalPosition(_)
+                | Telemetry::CameraImageCaptured(_)
+        )
+    }
+
     fn timed_sample(&mut self, recv_unix_us: u64, t: Telemetry) {
         let Some(time) = Self::sample_time(&t) else {
             return;
@@ -303,9 +312,13 @@ impl TelemetryState {
         match time {
             VehicleTime::UnixUs(unix) => self.apply(unix, None, t),
             VehicleTime::BootUs(boot_us) => {
-                let obs = self.clock.observe_boot_ms(boot_us / 1000);
-                self.after_boot_observation(obs);
-                self.clock.on_receive_stamp(recv_unix_us, boot_us / 1000);
+                // Only message times (`time_boot_ms`) drive reboot detection and the receive-stamp
+                // fallback: sensor times (exposure, GNSS `time_usec`) may lag the message.
+                if Self::carries_message_time(&t) {
+                    let obs = self.clock.observe_boot_ms(boot_us / 1000);
+                    self.after_boot_observation(obs);
+                    self.clock.on_receive_stamp(recv_unix_us, boot_us / 1000);
+                }
                 // Triggers keep their boot stamp: they are mapped when paired.
                 if let Telemetry::CameraTrigger(c) = &t {
                     self.stats.triggers += 1;
