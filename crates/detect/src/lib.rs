@@ -10,6 +10,7 @@
 pub mod distance;
 pub mod error;
 pub mod features;
+pub mod frame;
 pub mod matching;
 pub mod projection;
 pub mod refine;
@@ -18,6 +19,7 @@ pub mod regions;
 pub use distance::{Descriptor, Kernel};
 pub use error::DetectError;
 pub use features::{FrameFeatures, Keypoint};
+pub use frame::{detect_frame, FrameConfig, FrameDetection, StageTimings};
 pub use matching::{directed_match, Match, MatchConfig, MatchResult, UnmatchedReason};
 pub use projection::{PoseCovariance, PoseUncertainty, ProjectedPoint};
 pub use refine::{

@@ -339,3 +339,86 @@ fn perturbed_pose_radius_still_finds_them_and_refinement_recovers_the_pose() {
         assert!(precision2 > 0.98, "{precision2}");
     }
 }
+
+#[test]
+fn detect_frame_chain_on_an_unchanged_view() {
+    let fx = load();
+    let image_id = 30;
+    let recon = leave_one_out(&fx.recon, image_id);
+    let map = build_map(&fx, &recon);
+    let features = features_of(&fx, image_id);
+    let truth = true_pose(&fx.recon, image_id);
+    let reported = cdgnss_error(&truth, 42);
+    let det = mapdelta_detect::detect_frame(
+        &map,
+        &fx.camera,
+        &reported,
+        &PoseUncertainty::CDGNSS,
+        &features,
+        &mapdelta_detect::FrameConfig::default(),
+    )
+    .expect("detect");
+    let r = det.refinement.as_ref().expect("refinement ran");
+    let dc = (det.pose.center_in_a() - truth.center_in_a()).norm();
+    eprintln!(
+        "image {image_id}: first {} -> final {} matches, {:?}, centre error {dc:.4} m, {} regions, {:?}",
+        det.first_pass_matches,
+        det.matches.matches.len(),
+        r.outcome,
+        det.regions.len(),
+        det.timings
+    );
+    assert!(det.second_pass && r.accepted);
+    assert!(dc < 0.01, "{dc}");
+    assert!(det.matches.matches.len() >= det.first_pass_matches);
+    let s = score(
+        &fx.recon,
+        image_id,
+        &map,
+        &det.projection.points,
+        &det.matches,
+    );
+    assert!(
+        s.correct as f64 > 0.9 * s.expected as f64,
+        "{} of {}",
+        s.correct,
+        s.expected
+    );
+    assert!(det.timings.total_us >= det.timings.projection_us + det.timings.matching_us);
+    // Leave-one-out removes the points only this image and one other saw, which leaves holes
+    // in the map that the real map does not have, so regions are only printed above. With the
+    // full map, whatever regions the clustering reports on this unchanged view must not come
+    // from matching failures: features COLMAP triangulated (they have a track) are matched, so
+    // region features are (almost all) ones COLMAP itself never triangulated.
+    let full = build_map(&fx, &fx.recon);
+    let det = mapdelta_detect::detect_frame(
+        &full,
+        &fx.camera,
+        &reported,
+        &PoseUncertainty::CDGNSS,
+        &features,
+        &mapdelta_detect::FrameConfig::default(),
+    )
+    .expect("detect");
+    let img = &fx.recon.images[&image_id];
+    let region_features: Vec<u32> = det
+        .regions
+        .iter()
+        .flat_map(|r| r.feature_indices.iter().copied())
+        .collect();
+    let tracked = region_features
+        .iter()
+        .filter(|&&f| img.points2d[f as usize].point3d_id.is_some())
+        .count();
+    eprintln!(
+        "full map: {} regions, {} features, {tracked} of them with a COLMAP track",
+        det.regions.len(),
+        region_features.len()
+    );
+    assert!(det.second_pass);
+    assert!(
+        tracked * 10 <= region_features.len(),
+        "{tracked} of {} region features were triangulated by COLMAP",
+        region_features.len()
+    );
+}

@@ -1,0 +1,227 @@
+//! The whole per-frame chain: projection -> directed matching -> pose refinement -> second,
+//! tighter pass -> change regions, with per-stage timings.
+
+use std::time::Instant;
+
+use mapdelta_geom::camera::Camera;
+use mapdelta_map::Map;
+use nalgebra::{Vector2, Vector3};
+
+use crate::error::DetectError;
+use crate::features::FrameFeatures;
+use crate::matching::{directed_match, MatchConfig, MatchResult};
+use crate::projection::{
+    project_map_with_covariance, PoseCovariance, PoseUncertainty, Projection, ProjectionConfig,
+    RadiusMode,
+};
+use crate::refine::{refine_pose, CamFromWorld, Correspondence, RefineConfig, Refinement};
+use crate::regions::{change_regions, ChangeRegion, RegionConfig};
+
+/// Parameters of [`detect_frame`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameConfig {
+    /// First-pass projection (radius from the reported pose's uncertainty).
+    pub projection: ProjectionConfig,
+    /// Matching (both passes).
+    pub matching: MatchConfig,
+    /// Run refinement and the second pass.
+    pub refine_enabled: bool,
+    /// Refinement.
+    pub refine: RefineConfig,
+    /// Radius rule of the second pass (fed with the refined pose's covariance).
+    pub second_pass_radius: RadiusMode,
+    /// The refined covariance `σ² (JᵀJ)⁻¹` is optimistic (map-point errors are correlated);
+    /// it is multiplied by this before the second pass.
+    pub second_pass_covariance_scale: f64,
+    /// Change regions.
+    pub regions: RegionConfig,
+}
+
+impl Default for FrameConfig {
+    fn default() -> Self {
+        FrameConfig {
+            projection: ProjectionConfig::default(),
+            matching: MatchConfig::default(),
+            refine_enabled: true,
+            refine: RefineConfig::default(),
+            second_pass_radius: RadiusMode::FromCovariance {
+                sigma_factor: 3.0,
+                min_radius_px: 4.0,
+                max_radius_px: 16.0,
+                keypoint_sigma_px: 1.0,
+            },
+            second_pass_covariance_scale: 4.0,
+            regions: RegionConfig::default(),
+        }
+    }
+}
+
+/// Wall-clock time of each stage, microseconds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct StageTimings {
+    /// First projection.
+    pub projection_us: u64,
+    /// First matching pass.
+    pub matching_us: u64,
+    /// Pose refinement.
+    pub refinement_us: u64,
+    /// Second projection + matching (0 if not run).
+    pub second_pass_us: u64,
+    /// Clustering and scoring.
+    pub regions_us: u64,
+    /// Everything.
+    pub total_us: u64,
+}
+
+/// Result of [`detect_frame`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct FrameDetection {
+    /// The pose the final pass used (refined if refinement was accepted, else the reported).
+    pub pose: CamFromWorld,
+    /// Projection of the final pass.
+    pub projection: Projection,
+    /// Matches of the final pass (`unseen_points` index `projection.points`).
+    pub matches: MatchResult,
+    /// Number of matches of the first pass.
+    pub first_pass_matches: usize,
+    /// The refinement report (None when disabled).
+    pub refinement: Option<Refinement>,
+    /// Whether the second pass ran (refinement accepted).
+    pub second_pass: bool,
+    /// Change regions.
+    pub regions: Vec<ChangeRegion>,
+    /// Stage timings.
+    pub timings: StageTimings,
+}
+
+fn micros(since: Instant) -> u64 {
+    u64::try_from(since.elapsed().as_micros()).unwrap_or(u64::MAX)
+}
+
+/// 2D-3D correspondences of matches (map positions, keypoint pixels). Matches naming a
+/// feature or map point that does not exist are errors.
+pub fn correspondences_of<D: AsRef<[u8]>>(
+    map: &Map<D>,
+    features: &FrameFeatures,
+    result: &MatchResult,
+) -> Result<Vec<Correspondence>, DetectError> {
+    let positions = map.positions_enu_m();
+    result
+        .matches
+        .iter()
+        .enumerate()
+        .map(|(k, m)| {
+            let p = positions
+                .get(m.map_index as usize)
+                .ok_or(DetectError::MapIndexOutOfRange {
+                    projected_index: m.projected_index as usize,
+                    map_index: m.map_index,
+                    map_len: positions.len(),
+                })?;
+            let kp = features.keypoints.get(m.feature_index as usize).ok_or(
+                DetectError::FeatureIndexOutOfRange {
+                    match_index: k,
+                    feature_index: m.feature_index,
+                    feature_len: features.len(),
+                },
+            )?;
+            Ok(Correspondence {
+                point_in_world: Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])),
+                pixel_px: Vector2::new(f64::from(kp.x_px), f64::from(kp.y_px)),
+            })
+        })
+        .collect()
+}
+
+/// Runs the per-frame chain on one frame.
+///
+/// `reported` is the frame's camera pose from telemetry (camera <- world, world = the map's
+/// ENU frame) and `uncertainty` its 1-σ error. The first pass projects with radii from that
+/// uncertainty; if refinement is enabled and accepted (see [`refine_pose`]), a second pass
+/// projects from the refined pose with radii from its (scaled) covariance and replaces the
+/// first. Regions are computed from the final pass.
+pub fn detect_frame<D: AsRef<[u8]>>(
+    map: &Map<D>,
+    camera: &Camera,
+    reported: &CamFromWorld,
+    uncertainty: &PoseUncertainty,
+    features: &FrameFeatures,
+    cfg: &FrameConfig,
+) -> Result<FrameDetection, DetectError> {
+    if !(cfg.second_pass_covariance_scale.is_finite() && cfg.second_pass_covariance_scale > 0.0) {
+        return Err(DetectError::InvalidConfig {
+            field: "FrameConfig::second_pass_covariance_scale",
+            value: cfg.second_pass_covariance_scale.to_string(),
+            reason: "must be finite and > 0",
+        });
+    }
+    let start = Instant::now();
+    let mut timings = StageTimings::default();
+
+    let t = Instant::now();
+    let cov = PoseCovariance::from_uncertainty(uncertainty, &reported.rotation_matrix())?;
+    let mut projection = project_map_with_covariance(map, camera, reported, &cov, &cfg.projection)?;
+    timings.projection_us = micros(t);
+
+    let t = Instant::now();
+    let mut matches = directed_match(
+        &projection.points,
+        map.descriptors(),
+        features,
+        &cfg.matching,
+    )?;
+    timings.matching_us = micros(t);
+    let first_pass_matches = matches.matches.len();
+
+    let mut pose = *reported;
+    let mut refinement = None;
+    let mut second_pass = false;
+    if cfg.refine_enabled {
+        let t = Instant::now();
+        let corr = correspondences_of(map, features, &matches)?;
+        let r = refine_pose(camera, reported, &corr, &cfg.refine)?;
+        timings.refinement_us = micros(t);
+        if let (true, Some(rcov)) = (r.accepted, r.covariance) {
+            let t = Instant::now();
+            let scaled = PoseCovariance {
+                cov: rcov.cov * cfg.second_pass_covariance_scale,
+            };
+            let second_cfg = ProjectionConfig {
+                radius: cfg.second_pass_radius,
+                ..cfg.projection.clone()
+            };
+            projection = project_map_with_covariance(map, camera, &r.pose, &scaled, &second_cfg)?;
+            matches = directed_match(
+                &projection.points,
+                map.descriptors(),
+                features,
+                &cfg.matching,
+            )?;
+            timings.second_pass_us = micros(t);
+            pose = r.pose;
+            second_pass = true;
+        }
+        refinement = Some(r);
+    }
+
+    let t = Instant::now();
+    let regions = change_regions(
+        features,
+        &projection.points,
+        &matches,
+        (camera.width_px(), camera.height_px()),
+        &cfg.regions,
+    )?;
+    timings.regions_us = micros(t);
+    timings.total_us = micros(start);
+    Ok(FrameDetection {
+        pose,
+        projection,
+        matches,
+        first_pass_matches,
+        refinement,
+        second_pass,
+        regions,
+        timings,
+    })
+}
