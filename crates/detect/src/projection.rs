@@ -635,7 +635,7 @@ mod tests {
         );
         assert!((m.radius_px(|| Matrix2::new(25.0, 0.0, 0.0, 4.0)) - 15.0).abs() < 1e-6);
         assert_eq!(
-            RadiusMode::Fixed { radius_px: 2.5 }.radius_px(|| Matrix2::identity()),
+            RadiusMode::Fixed { radius_px: 2.5 }.radius_px(Matrix2::identity),
             2.5
         );
     }
