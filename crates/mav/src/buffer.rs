@@ -1,7 +1,8 @@
 //! A bounded, time-indexed buffer of vehicle attitude, position and GNSS fix samples, queried
 //! with [`PoseBuffer::pose_at`].
 //!
-//! * Times are UNIX-epoch microseconds on the pose axis (see [`crate::clock`]).
+//! * Times are microseconds on one monotonic axis; [`crate::ingest::TelemetryState`] uses the
+//!   vehicle's boot clock, so boot-stamped samples and triggers need no clock offset at all.
 //! * Position: interpolated linearly in the map's local ENU frame (converted from WGS84 at
 //!   insertion through `mapdelta_geom::geodesy`); ellipsoidal height = `alt_amsl + N`, where `N`
 //!   is the geoid separation measured by the GNSS receiver (`alt_ellipsoid - alt` of the latest
@@ -248,7 +249,7 @@ impl PoseBufferConfig {
 /// Vehicle pose at a time, with its uncertainty.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct VehiclePose {
-    /// Query time, UNIX µs.
+    /// Query time on the buffer's axis (vehicle boot µs in [`crate::ingest::TelemetryState`]).
     pub time_us: u64,
     /// Body origin in the map's ENU frame, metres.
     pub position_enu_m: Vector3<f64>,
@@ -680,7 +681,14 @@ impl PoseBuffer {
         })
     }
 
-    /// The vehicle pose at `t_us` (UNIX µs), or why there is none.
+    /// Forget every sample (the vehicle rebooted: its time axis restarted).
+    pub fn clear(&mut self) {
+        self.attitude.clear();
+        self.position.clear();
+        self.fixes.clear();
+    }
+
+    /// The vehicle pose at `t_us` (buffer axis), or why there is none.
     pub fn pose_at(&self, t_us: u64) -> Result<VehiclePose, PoseReject> {
         let (q, ext_q) = self.attitude_at(t_us)?;
         let (p, ext_p) = self.position_at(t_us)?;

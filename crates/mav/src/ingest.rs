@@ -1,13 +1,14 @@
 //! Telemetry state: feeds [`StampedMessage`]s into the clock, the pose buffer and the trigger
 //! table, and pairs frames with poses.
 //!
-//! Time handling per message:
-//! * UNIX-stamped fields (`time_usec` >= 1e15, `time_utc`) are used as they are.
-//! * Boot-stamped fields are mapped with the [`ClockSync`] offset. While no offset is known (start
-//!   of a stream, or after a vehicle reboot), boot-stamped samples wait in a bounded queue
-//!   ([`IngestConfig::max_pending`]) and are replayed once an offset arrives; overflow is counted.
-//! * A reboot (boot time going backwards) also clears the trigger table: image sequence numbers
-//!   restart with the autopilot.
+//! Time handling: the pose buffer's axis is the **vehicle boot clock** (µs). Attitude and
+//! position carry `time_boot_ms`, so they go in without any clock offset, and a boot-stamped
+//! CAMERA_TRIGGER (PX4) is paired without one too: offset estimation errors cannot move a frame
+//! relative to its poses. Only UNIX-stamped inputs (a UNIX `time_usec`, `frames.csv` rows, GNSS
+//! reports with UNIX time) are mapped with the [`ClockSync`] offset; while none is known they wait
+//! in a bounded queue ([`IngestConfig::max_pending`], overflow counted). A vehicle reboot (boot
+//! time going backwards) restarts the axis: the buffer, the trigger table (image sequence numbers
+//! restart with the autopilot) and the clock estimate are cleared and the reboot is counted.
 //!
 //! ATTITUDE is a fallback: it is used only when no ATTITUDE_QUATERNION arrived within
 //! [`IngestConfig::attitude_quaternion_timeout_us`] (vehicle time).
@@ -144,10 +145,10 @@ pub struct IngestStats {
     pub reboots: u64,
 }
 
-/// A boot-stamped sample waiting for a clock offset.
+/// A UNIX-stamped sample waiting for a clock offset.
 #[derive(Debug, Clone)]
 struct Pending {
-    boot_us: u64,
+    unix_us: u64,
     telemetry: Telemetry,
 }
 
@@ -158,13 +159,15 @@ pub struct PairedFrame {
     pub seq: u32,
     /// Exposure time (trigger + rig time offset), UNIX µs.
     pub exposure_time_us: u64,
+    /// Exposure time on the vehicle's boot clock (the pose buffer's axis), µs.
+    pub exposure_boot_us: u64,
     /// Vehicle pose at exposure.
     pub vehicle: VehiclePose,
     /// Camera pose at exposure.
     pub camera: CameraPose,
     /// Which height the position used (goes into each detection's metadata).
     pub altitude_source: AltitudeSource,
-    /// Where the time offset came from (`None` when the trigger time was already UNIX).
+    /// Source of the boot <-> UNIX offset used for this frame.
     pub time_source: Option<TimeSource>,
 }
 
@@ -280,8 +283,9 @@ impl TelemetryState {
             self.stats.reboots += 1;
             self.triggers.clear();
             self.pending.clear();
+            self.buffer.clear();
             self.last_quaternion_boot_us = None;
-            tracing::warn!("vehicle reboot detected: clock offset and trigger table reset");
+            tracing::warn!("vehicle reboot detected: clock offset, poses and trigger table reset");
         }
     }
 
@@ -309,8 +313,13 @@ impl TelemetryState {
         let Some(time) = Self::sample_time(&t) else {
             return;
         };
+        // Triggers keep their stamp as sent: they are put on the buffer's axis when paired.
+        if let Telemetry::CameraTrigger(c) = &t {
+            self.stats.triggers += 1;
+            self.remember_trigger(c.seq, c.time);
+            return;
+        }
         match time {
-            VehicleTime::UnixUs(unix) => self.apply(unix, None, t),
             VehicleTime::BootUs(boot_us) => {
                 // Only message times (`time_boot_ms`) drive reboot detection and the receive-stamp
                 // fallback: sensor times (exposure, GNSS `time_usec`) may lag the message.
@@ -319,30 +328,26 @@ impl TelemetryState {
                     self.after_boot_observation(obs);
                     self.clock.on_receive_stamp(recv_unix_us, boot_us / 1000);
                 }
-                // Triggers keep their boot stamp: they are mapped when paired.
-                if let Telemetry::CameraTrigger(c) = &t {
-                    self.stats.triggers += 1;
-                    self.remember_trigger(c.seq, c.time);
-                    return;
-                }
-                match self.clock.unix_from_boot_us(boot_us) {
-                    Some((unix, _)) => {
-                        self.flush_pending();
-                        self.apply(unix, Some(boot_us), t);
-                    }
-                    None => {
-                        self.stats.pending_queued += 1;
-                        if self.pending.len() >= self.cfg.max_pending {
-                            self.pending.pop_front();
-                            self.stats.pending_dropped += 1;
-                        }
-                        self.pending.push_back(Pending {
-                            boot_us,
-                            telemetry: t,
-                        });
-                    }
-                }
+                self.flush_pending();
+                self.apply(boot_us, t);
             }
+            VehicleTime::UnixUs(unix_us) => match self.clock.boot_from_unix_us(unix_us) {
+                Some(boot_us) => {
+                    self.flush_pending();
+                    self.apply(boot_us, t);
+                }
+                None => {
+                    self.stats.pending_queued += 1;
+                    if self.pending.len() >= self.cfg.max_pending {
+                        self.pending.pop_front();
+                        self.stats.pending_dropped += 1;
+                    }
+                    self.pending.push_back(Pending {
+                        unix_us,
+                        telemetry: t,
+                    });
+                }
+            },
         }
     }
 
@@ -351,8 +356,8 @@ impl TelemetryState {
             return;
         }
         while let Some(p) = self.pending.pop_front() {
-            if let Some((unix, _)) = self.clock.unix_from_boot_us(p.boot_us) {
-                self.apply(unix, Some(p.boot_us), p.telemetry);
+            if let Some(boot_us) = self.clock.boot_from_unix_us(p.unix_us) {
+                self.apply(boot_us, p.telemetry);
             }
         }
     }
@@ -364,39 +369,34 @@ impl TelemetryState {
         }
     }
 
-    /// Apply a sample at UNIX time `unix_us` (`boot_us` when it was boot-stamped).
-    fn apply(&mut self, unix_us: u64, boot_us: Option<u64>, t: Telemetry) {
+    /// Apply a sample at vehicle boot time `boot_us` (the buffer's time axis).
+    fn apply(&mut self, boot_us: u64, t: Telemetry) {
         match t {
             Telemetry::Attitude(a) => {
                 if a.from_euler {
-                    let quat_recent = match (self.last_quaternion_boot_us, boot_us) {
-                        (Some(q), Some(b)) => {
-                            b.abs_diff(q) <= self.cfg.attitude_quaternion_timeout_us
-                        }
-                        _ => false,
-                    };
+                    let quat_recent = self.last_quaternion_boot_us.is_some_and(|q| {
+                        boot_us.abs_diff(q) <= self.cfg.attitude_quaternion_timeout_us
+                    });
                     if quat_recent {
                         self.stats.attitude_euler_skipped += 1;
                         return;
                     }
                     self.stats.attitude_euler_used += 1;
-                } else if let Some(b) = boot_us {
-                    self.last_quaternion_boot_us =
-                        Some(self.last_quaternion_boot_us.map_or(b, |q| q.max(b)));
+                } else {
+                    self.last_quaternion_boot_us = Some(
+                        self.last_quaternion_boot_us
+                            .map_or(boot_us, |q| q.max(boot_us)),
+                    );
                 }
-                self.buffer.push_attitude(unix_us, a.q_ned_from_body);
+                self.buffer.push_attitude(boot_us, a.q_ned_from_body);
             }
             Telemetry::GlobalPosition(p)
                 if self.cfg.position_source == PositionSource::GlobalPositionInt =>
             {
                 self.buffer
-                    .push_position_amsl(unix_us, p.lat_deg, p.lon_deg, p.alt_amsl_m);
+                    .push_position_amsl(boot_us, p.lat_deg, p.lon_deg, p.alt_amsl_m);
             }
-            Telemetry::GpsRaw(g) => self.apply_gps(unix_us, &g),
-            Telemetry::CameraTrigger(c) => {
-                self.stats.triggers += 1;
-                self.remember_trigger(c.seq, VehicleTime::UnixUs(unix_us));
-            }
+            Telemetry::GpsRaw(g) => self.apply_gps(boot_us, &g),
             Telemetry::CameraImageCaptured(c) => {
                 self.stats.images_captured += 1;
                 if c.success {
@@ -404,7 +404,7 @@ impl TelemetryState {
                         // CAMERA_TRIGGER wins when both report the same image.
                         self.triggers
                             .entry(seq)
-                            .or_insert(VehicleTime::UnixUs(unix_us));
+                            .or_insert(VehicleTime::BootUs(boot_us));
                     }
                 }
             }
@@ -412,14 +412,14 @@ impl TelemetryState {
         }
     }
 
-    fn apply_gps(&mut self, unix_us: u64, g: &GpsRaw) {
+    fn apply_gps(&mut self, boot_us: u64, g: &GpsRaw) {
         let separation = g.alt_ellipsoid_m.map(|e| e - g.alt_amsl_m);
         self.buffer
-            .push_fix(unix_us, g.instance, g.fix, g.h_acc_m, g.v_acc_m, separation);
+            .push_fix(boot_us, g.instance, g.fix, g.h_acc_m, g.v_acc_m, separation);
         if self.cfg.position_source == PositionSource::GpsRawInt && g.instance == 0 {
             match g.alt_ellipsoid_m {
                 Some(h) => self.buffer.push_position_ellipsoidal(
-                    unix_us,
+                    boot_us,
                     g.lat_deg,
                     g.lon_deg,
                     h,
@@ -427,66 +427,82 @@ impl TelemetryState {
                 ),
                 None => self
                     .buffer
-                    .push_position_amsl(unix_us, g.lat_deg, g.lon_deg, g.alt_amsl_m),
+                    .push_position_amsl(boot_us, g.lat_deg, g.lon_deg, g.alt_amsl_m),
             }
         }
     }
 
-    /// Exposure time (UNIX µs) of the frame with this image sequence number, from the trigger
-    /// table (CAMERA_TRIGGER, else CAMERA_IMAGE_CAPTURED), without the rig offset.
-    pub fn trigger_time_us(&self, seq: u32) -> Result<(u64, Option<TimeSource>), PoseReject> {
-        match self.triggers.get(&seq) {
-            None => Err(PoseReject::TriggerNotSeen { seq }),
-            Some(VehicleTime::UnixUs(u)) => Ok((*u, None)),
-            Some(VehicleTime::BootUs(b)) => self
-                .clock
-                .unix_from_boot_us(*b)
-                .map(|(u, s)| (u, Some(s)))
-                .ok_or(PoseReject::NoClock),
-        }
+    /// Trigger time of the frame with this image sequence number, from the trigger table
+    /// (CAMERA_TRIGGER, else CAMERA_IMAGE_CAPTURED), without the rig offset, as sent.
+    pub fn trigger_time(&self, seq: u32) -> Result<VehicleTime, PoseReject> {
+        self.triggers
+            .get(&seq)
+            .copied()
+            .ok_or(PoseReject::TriggerNotSeen { seq })
     }
 
     /// Pair the frame with image sequence `seq` via its trigger.
     pub fn pair_trigger(&self, seq: u32, rig: &RigConfig) -> Result<PairedFrame, PoseReject> {
-        let (t, source) = self.trigger_time_us(seq)?;
-        self.pair_at(seq, t, source, rig)
+        let t = self.trigger_time(seq)?;
+        self.pair_at(seq, t, rig)
     }
 
     /// Pair a frame whose trigger time is known (a `frames.csv` row: UNIX µs, or a boot time
-    /// below 1e15 that is mapped with the clock).
+    /// below 1e15 µs).
     pub fn pair_frame(
         &self,
         seq: u32,
         time_usec: u64,
         rig: &RigConfig,
     ) -> Result<PairedFrame, PoseReject> {
-        match VehicleTime::from_time_usec(time_usec) {
-            VehicleTime::UnixUs(u) => self.pair_at(seq, u, None, rig),
-            VehicleTime::BootUs(b) => {
-                let (u, s) = self.clock.unix_from_boot_us(b).ok_or(PoseReject::NoClock)?;
-                self.pair_at(seq, u, Some(s), rig)
-            }
-        }
+        self.pair_at(seq, VehicleTime::from_time_usec(time_usec), rig)
+    }
+
+    /// Is the pose at this trigger time settled (both streams hold a later sample)? A live
+    /// pipeline waits for this so that it interpolates rather than extrapolates.
+    pub fn pose_settled(&self, time: VehicleTime) -> bool {
+        let boot = match time {
+            VehicleTime::BootUs(b) => Some(b),
+            VehicleTime::UnixUs(u) => self.clock.boot_from_unix_us(u),
+        };
+        boot.is_some_and(|b| self.buffer.has_samples_after(b))
     }
 
     fn pair_at(
         &self,
         seq: u32,
-        trigger_us: u64,
-        time_source: Option<TimeSource>,
+        trigger: VehicleTime,
         rig: &RigConfig,
     ) -> Result<PairedFrame, PoseReject> {
-        let exposure_time_us = rig
-            .exposure_time_us(trigger_us)
+        let offset = self.clock.offset();
+        // The buffer's axis is boot time: a boot-stamped trigger needs no clock at all.
+        let (trigger_boot_us, time_source) = match trigger {
+            VehicleTime::BootUs(b) => (b, None),
+            VehicleTime::UnixUs(u) => (
+                self.clock.boot_from_unix_us(u).ok_or(PoseReject::NoClock)?,
+                offset.map(|o| o.source),
+            ),
+        };
+        let exposure_boot_us = rig
+            .exposure_time_us(trigger_boot_us)
             .ok_or(PoseReject::NoClock)?;
-        let vehicle = self.buffer.pose_at(exposure_time_us)?;
+        let exposure_time_us = match trigger {
+            VehicleTime::UnixUs(u) => rig.exposure_time_us(u).ok_or(PoseReject::NoClock)?,
+            VehicleTime::BootUs(_) => self
+                .clock
+                .unix_from_boot_us(exposure_boot_us)
+                .map(|(u, _)| u)
+                .ok_or(PoseReject::NoClock)?,
+        };
+        let vehicle = self.buffer.pose_at(exposure_boot_us)?;
         Ok(PairedFrame {
             seq,
             exposure_time_us,
+            exposure_boot_us,
             camera: rig.camera_pose(&vehicle),
             altitude_source: vehicle.altitude_source,
             vehicle,
-            time_source,
+            time_source: time_source.or(offset.map(|o| o.source)),
         })
     }
 }
