@@ -157,8 +157,9 @@ struct Pending {
 pub struct PairedFrame {
     /// Image sequence number.
     pub seq: u32,
-    /// Exposure time (trigger + rig time offset), UNIX µs.
-    pub exposure_time_us: u64,
+    /// Exposure time (trigger + rig time offset), UNIX µs; `None` for a boot-stamped trigger
+    /// while no clock offset is known (the pose does not need one).
+    pub exposure_time_us: Option<u64>,
     /// Exposure time on the vehicle's boot clock (the pose buffer's axis), µs.
     pub exposure_boot_us: u64,
     /// Vehicle pose at exposure.
@@ -487,12 +488,11 @@ impl TelemetryState {
             .exposure_time_us(trigger_boot_us)
             .ok_or(PoseReject::NoClock)?;
         let exposure_time_us = match trigger {
-            VehicleTime::UnixUs(u) => rig.exposure_time_us(u).ok_or(PoseReject::NoClock)?,
+            VehicleTime::UnixUs(u) => rig.exposure_time_us(u),
             VehicleTime::BootUs(_) => self
                 .clock
                 .unix_from_boot_us(exposure_boot_us)
-                .map(|(u, _)| u)
-                .ok_or(PoseReject::NoClock)?,
+                .map(|(u, _)| u),
         };
         let vehicle = self.buffer.pose_at(exposure_boot_us)?;
         Ok(PairedFrame {
@@ -593,4 +593,183 @@ pub fn parse_frames_csv(text: &str, path: &Path) -> Result<Vec<FrameRow>, Frames
         });
     }
     Ok(rows)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::message::{
+        Attitude, CameraImageCaptured, CameraTrigger, FixQuality, GlobalPosition,
+    };
+    use nalgebra::{UnitQuaternion, Vector3};
+
+    const OFF_US: u64 = 1_717_000_000_000_000;
+
+    fn origin() -> Geodetic {
+        Geodetic {
+            lat_deg: 30.2862,
+            lon_deg: -97.7365,
+            h_ellipsoid_m: 180.0,
+        }
+    }
+
+    fn rig() -> RigConfig {
+        RigConfig::from_toml_str(
+            include_str!("../../../config/rig.toml"),
+            Path::new("config/rig.toml"),
+        )
+        .expect("rig")
+    }
+
+    fn attitude(boot_ms: u32, yaw: f64, from_euler: bool) -> Telemetry {
+        Telemetry::Attitude(Attitude {
+            time: VehicleTime::from_boot_ms(boot_ms),
+            q_ned_from_body: UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+            body_rates_rad_s: Vector3::zeros(),
+            from_euler,
+        })
+    }
+
+    fn position(boot_ms: u32) -> Telemetry {
+        Telemetry::GlobalPosition(GlobalPosition {
+            time: VehicleTime::from_boot_ms(boot_ms),
+            lat_deg: 30.2862,
+            lon_deg: -97.7365,
+            alt_amsl_m: 182.0,
+            relative_alt_m: 2.0,
+            vel_ned_m_s: Vector3::zeros(),
+        })
+    }
+
+    fn gps(time: VehicleTime, fix: FixQuality) -> Telemetry {
+        Telemetry::GpsRaw(GpsRaw {
+            instance: 0,
+            time,
+            fix,
+            lat_deg: 30.2862,
+            lon_deg: -97.7365,
+            alt_amsl_m: 182.0,
+            alt_ellipsoid_m: None,
+            h_acc_m: Some(0.02),
+            v_acc_m: Some(0.03),
+            satellites: Some(20),
+        })
+    }
+
+    #[test]
+    fn attitude_euler_is_only_a_fallback() {
+        let mut s = TelemetryState::new(IngestConfig::default(), origin());
+        for k in 0..10u32 {
+            s.handle_telemetry(0, attitude(1000 + 20 * k, 0.5, false));
+            s.handle_telemetry(0, attitude(1010 + 20 * k, 2.0, true));
+        }
+        assert_eq!(s.stats().attitude_euler_skipped, 10);
+        // Quaternions stop: ATTITUDE takes over after the timeout.
+        s.handle_telemetry(0, attitude(3000, 2.0, true));
+        assert_eq!(s.stats().attitude_euler_used, 1);
+    }
+
+    #[test]
+    fn image_captured_pairs_and_unix_samples_wait_for_the_clock() {
+        let mut s = TelemetryState::new(IngestConfig::default(), origin());
+        let r = rig();
+        for k in 0..50u32 {
+            s.handle_telemetry(0, attitude(1000 + 20 * k, 0.1, false));
+            s.handle_telemetry(0, position(1000 + 20 * k));
+        }
+        // A UNIX-stamped GNSS report before any offset waits.
+        s.handle_telemetry(
+            0,
+            gps(
+                VehicleTime::UnixUs(OFF_US + 1_500_000),
+                FixQuality::RtkFixed,
+            ),
+        );
+        assert_eq!(s.stats().pending_queued, 1);
+        // A UNIX-stamped frame cannot be paired yet.
+        assert_eq!(
+            s.pair_frame(0, OFF_US + 1_500_000, &r),
+            Err(PoseReject::NoClock)
+        );
+        s.handle_telemetry(
+            0,
+            Telemetry::CameraImageCaptured(CameraImageCaptured {
+                time: VehicleTime::from_boot_ms(1500),
+                image_index: 7,
+                success: true,
+            }),
+        );
+        // Boot-stamped capture, but no fix report yet (it waits for the clock).
+        assert!(matches!(
+            s.pair_trigger(7, &r),
+            Err(PoseReject::NoFixInfo { .. })
+        ));
+        s.handle_telemetry(
+            0,
+            Telemetry::SystemTime {
+                time_unix_us: OFF_US + 1_600_000,
+                time_boot_ms: 1600,
+            },
+        );
+        let p = s
+            .pair_trigger(7, &r)
+            .expect("paired after the clock arrived");
+        assert_eq!(p.exposure_boot_us, 1_500_000);
+        assert_eq!(p.exposure_time_us, Some(OFF_US + 1_500_000));
+        assert_eq!(p.time_source, Some(TimeSource::SystemTime));
+        assert_eq!(
+            s.pair_frame(7, OFF_US + 1_500_000, &r)
+                .map(|q| q.exposure_boot_us),
+            Ok(1_500_000)
+        );
+        assert!(s.pose_settled(VehicleTime::BootUs(1_500_000)));
+        assert!(!s.pose_settled(VehicleTime::BootUs(2_500_000)));
+        // Unknown trigger and a poor fix are typed drops.
+        assert_eq!(
+            s.pair_trigger(8, &r),
+            Err(PoseReject::TriggerNotSeen { seq: 8 })
+        );
+        s.handle_telemetry(0, gps(VehicleTime::BootUs(1_400_000), FixQuality::Fix3d));
+        assert!(matches!(
+            s.pair_trigger(7, &r),
+            Err(PoseReject::FixTooPoor {
+                fix: FixQuality::Fix3d,
+                ..
+            })
+        ));
+        assert_eq!(
+            s.pair_trigger(7, &r).map_err(|e| e.reason()),
+            Err("fix_too_poor")
+        );
+        s.handle_telemetry(
+            0,
+            Telemetry::CameraTrigger(CameraTrigger {
+                time: VehicleTime::BootUs(9_000_000),
+                seq: 9,
+            }),
+        );
+        assert!(matches!(
+            s.pair_trigger(9, &r),
+            Err(PoseReject::TooFarExtrapolation { .. })
+        ));
+    }
+
+    #[test]
+    fn frames_csv_errors_name_the_line() {
+        let p = Path::new("frames.csv");
+        let ok = parse_frames_csv(
+            "seq,time_usec,filename\n0,1717254601936598,frames/0000.jpg\n",
+            p,
+        )
+        .expect("ok");
+        assert_eq!(ok[0].filename, "frames/0000.jpg");
+        let bad = parse_frames_csv(
+            "seq,time_usec,filename\n0,1717254601936598,a.jpg\nx,1,b.jpg\n",
+            p,
+        )
+        .map(|_| ())
+        .expect_err("bad seq");
+        assert!(bad.to_string().starts_with("frames.csv:3: seq"), "{bad}");
+        assert!(parse_frames_csv("a,b\n", p).is_err());
+    }
 }

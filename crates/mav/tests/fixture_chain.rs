@@ -56,7 +56,7 @@ fn check_flight(flight: &str, expected_records: u64) {
             .unwrap_or_else(|e| panic!("{flight} frame {}: {e}", row.seq));
         // The same through the CAMERA_TRIGGER table.
         let by_trigger = state.pair_trigger(row.seq, &rig).expect("trigger pairing");
-        assert_eq!(by_trigger.exposure_time_us, row.time_usec);
+        assert_eq!(by_trigger.exposure_time_us, Some(row.time_usec));
         assert_eq!(paired.altitude_source, AltitudeSource::GnssEllipsoid);
         assert_eq!(paired.vehicle.extrapolated_us, 0);
 

@@ -337,7 +337,7 @@ fn reboot_mid_log_resets_the_clock_and_triggers() {
     );
     // Trigger 3 of the first boot was paired at boot 105.007 s (105.007 m north).
     let before = paired_before.expect("trigger 3 before the reboot paired");
-    assert_eq!(before.exposure_time_us, OFF1_US + 105_007_000);
+    assert_eq!(before.exposure_time_us, Some(OFF1_US + 105_007_000));
     let north_at = |north_m: f64| {
         let lat = f64::from(302_862_000i32 + (north_m / 111_000.0 * 1e7) as i32) * 1e-7;
         state
@@ -358,7 +358,7 @@ fn reboot_mid_log_resets_the_clock_and_triggers() {
     let after = state
         .pair_trigger(1, &rig)
         .expect("trigger 1 after the reboot");
-    assert_eq!(after.exposure_time_us, OFF2_US + 8_007_000);
+    assert_eq!(after.exposure_time_us, Some(OFF2_US + 8_007_000));
     assert!(
         (after.vehicle.position_enu_m - north_at(8.007)).norm() < 0.02,
         "{:?}",
