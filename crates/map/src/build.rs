@@ -5,8 +5,9 @@
 //! length and COLMAP's reprojection error.
 
 use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
-use mapdelta_colmap::Reconstruction;
+use mapdelta_colmap::{ColmapError, Database, Reconstruction};
 use mapdelta_geom::geodesy::Geodetic;
 use mapdelta_geom::pose::{Camera as CameraFrame, Pose, World};
 use nalgebra::Vector3;
@@ -88,9 +89,118 @@ pub enum BuildError {
         #[source]
         source: Box<dyn std::error::Error + Send + Sync>,
     },
+    /// The COLMAP model or database could not be read.
+    #[error(transparent)]
+    Colmap(#[from] ColmapError),
+    /// No database was given and none was found beside the model.
+    #[error("no database.db in {} or its parent; pass --database", .model_dir.display())]
+    NoDatabase {
+        /// The model directory.
+        model_dir: PathBuf,
+    },
     /// The map could not be written or validated.
     #[error(transparent)]
     Map(#[from] MapError),
+}
+
+/// The database used when none is given: `DIR/database.db`, else `DIR/../database.db`.
+pub fn default_database_path(model_dir: &Path) -> Result<PathBuf, BuildError> {
+    let here = model_dir.join("database.db");
+    if here.is_file() {
+        return Ok(here);
+    }
+    if let Some(parent) = model_dir.parent() {
+        let up = parent.join("database.db");
+        if up.is_file() {
+            return Ok(up);
+        }
+    }
+    Err(BuildError::NoDatabase {
+        model_dir: model_dir.to_path_buf(),
+    })
+}
+
+/// The database does not belong to the model.
+#[derive(Debug, thiserror::Error)]
+pub enum DatabaseMismatch {
+    /// The model's image is not in the database.
+    #[error("image {image_id} ({name}) of the model is not in the database's images table")]
+    MissingImage {
+        /// COLMAP `IMAGE_ID`.
+        image_id: u32,
+        /// The model's image name.
+        name: String,
+    },
+    /// Same id, different image.
+    #[error("image {image_id} is {model_name:?} in the model but {db_name:?} in the database")]
+    NameMismatch {
+        /// COLMAP `IMAGE_ID`.
+        image_id: u32,
+        /// Name in the model.
+        model_name: String,
+        /// Name in the database.
+        db_name: String,
+    },
+    /// The descriptor rows do not match the model's keypoints.
+    #[error("image {image_id} has {model_keypoints} keypoints in the model but {db_rows} descriptor rows in the database")]
+    RowMismatch {
+        /// COLMAP `IMAGE_ID`.
+        image_id: u32,
+        /// Keypoints in the model.
+        model_keypoints: usize,
+        /// Rows in the database.
+        db_rows: usize,
+    },
+    /// Reading failed.
+    #[error(transparent)]
+    Colmap(#[from] ColmapError),
+}
+
+/// Reads the COLMAP model in `model_dir` (BIN or TXT) and its descriptors from `database`,
+/// and compiles them into a [`MapInput`] (see [`build_map_input`]). Checks that the database
+/// belongs to the model: each observed image has the same name in both and as many descriptor
+/// rows as the model has keypoints.
+pub fn build_from_colmap(
+    model_dir: &Path,
+    database: &Path,
+    origin: Geodetic,
+    progress: &mut dyn FnMut(BuildStage, u64, u64),
+) -> Result<MapInput, BuildError> {
+    let recon = mapdelta_colmap::read_model(model_dir)?;
+    let db = Database::open(database)?;
+    let db_names: BTreeMap<u32, String> = db
+        .images()?
+        .into_iter()
+        .map(|i| (i.image_id, i.name))
+        .collect();
+    let descriptors_of = |image_id: u32| -> Result<Vec<Descriptor>, DatabaseMismatch> {
+        let img = recon.images.get(&image_id);
+        let model_name = img.map(|i| i.name.clone()).unwrap_or_default();
+        let db_name = db_names
+            .get(&image_id)
+            .ok_or_else(|| DatabaseMismatch::MissingImage {
+                image_id,
+                name: model_name.clone(),
+            })?;
+        if *db_name != model_name {
+            return Err(DatabaseMismatch::NameMismatch {
+                image_id,
+                model_name,
+                db_name: db_name.clone(),
+            });
+        }
+        let rows = db.descriptors(image_id)?.data;
+        let model_keypoints = img.map(|i| i.points2d.len()).unwrap_or(0);
+        if rows.len() != model_keypoints {
+            return Err(DatabaseMismatch::RowMismatch {
+                image_id,
+                model_keypoints,
+                db_rows: rows.len(),
+            });
+        }
+        Ok(rows)
+    };
+    build_map_input(&recon, origin, descriptors_of, progress)
 }
 
 /// Progress of a build, reported to a callback.
