@@ -4,7 +4,7 @@
 
 use std::f64::consts::PI;
 
-use crate::fastmath::{expn, fast_atan2_f, fast_expn, fast_sqrt_f, gradient_angle, mod_2pi_f};
+use crate::fastmath::{expn, fast_atan2_f, fast_expn, fast_sqrt_f};
 use crate::Normalization;
 
 /// Orientation bins of the descriptor.
@@ -18,10 +18,11 @@ pub(crate) const ORIENT_WINDOW: f64 = 1.5;
 /// Bins of the orientation histogram.
 const NBINS: usize = 36;
 
-/// One Gaussian scale level of an octave, held for a band of rows.
+/// Gradient of one Gaussian level for a range of octave rows: per pixel (magnitude, angle in
+/// [0, 2 pi]), as VLFeat's `update_gradient` stores them.
 #[derive(Clone, Copy)]
-pub(crate) struct LevelView<'a> {
-    /// Pixels of rows `first_row..first_row + rows`, row-major, `width` per row.
+pub(crate) struct GradView<'a> {
+    /// `2 * width` values per row, rows `first_row..`.
     pub data: &'a [f32],
     /// Octave width, pixels.
     pub width: usize,
@@ -31,51 +32,111 @@ pub(crate) struct LevelView<'a> {
     pub first_row: usize,
 }
 
-impl LevelView<'_> {
+impl GradView<'_> {
+    /// (magnitude, angle) at an octave pixel; (0, 0) outside the rows held.
     #[inline]
-    fn at(&self, x: usize, y: usize) -> f32 {
+    fn at(&self, x: usize, y: usize) -> (f32, f32) {
+        let i = y
+            .checked_sub(self.first_row)
+            .map(|r| 2 * (r * self.width + x));
+        match i.and_then(|i| self.data.get(i..i + 2)) {
+            Some(v) => (v[0], v[1]),
+            None => (0.0, 0.0),
+        }
+    }
+
+    /// One row of (magnitude, angle) pairs.
+    #[inline]
+    fn row(&self, y: usize) -> &[f32] {
+        let w2 = 2 * self.width;
         y.checked_sub(self.first_row)
-            .and_then(|r| self.data.get(r * self.width + x))
-            .copied()
-            .unwrap_or(0.0)
+            .and_then(|r| self.data.get(r * w2..r * w2 + w2))
+            .unwrap_or(&[])
     }
+}
 
-    /// Gradient (magnitude, angle in [0, 2 pi]) at an octave pixel as VLFeat's
-    /// `update_gradient` computes it (one-sided differences on the octave border).
-    #[inline]
-    pub fn gradient(&self, x: usize, y: usize) -> (f32, f32) {
-        let (w, h) = (self.width, self.height);
-        let gx = if w < 2 {
-            0.0
-        } else if x == 0 {
-            self.at(1, y) - self.at(0, y)
-        } else if x >= w - 1 {
-            self.at(w - 1, y) - self.at(w - 2, y)
-        } else {
-            0.5 * (self.at(x + 1, y) - self.at(x - 1, y))
-        };
-        let gy = if h < 2 {
-            0.0
-        } else if y == 0 {
-            self.at(x, 1) - self.at(x, 0)
-        } else if y >= h - 1 {
-            self.at(x, h - 1) - self.at(x, h - 2)
-        } else {
-            0.5 * (self.at(x, y + 1) - self.at(x, y - 1))
-        };
-        (fast_sqrt_f(gx * gx + gy * gy), gradient_angle(gx, gy))
+/// `floor` of a finite float as an integer, without a libm call (VLFeat's `vl_floor_f`).
+#[inline]
+pub(crate) fn floor_i32(x: f32) -> i32 {
+    let t = x as i32;
+    if (t as f32) > x {
+        t - 1
+    } else {
+        t
     }
+}
 
-    /// Interior gradient (caller guarantees `1 <= x <= w - 2`, `1 <= y <= h - 2`).
-    #[inline]
-    fn gradient_interior(&self, x: usize, y: usize) -> (f32, f32) {
-        let gx = 0.5 * (self.at(x + 1, y) - self.at(x - 1, y));
-        let gy = 0.5 * (self.at(x, y + 1) - self.at(x, y - 1));
-        (
-            fast_sqrt_f(gx * gx + gy * gy),
-            mod_2pi_f((fast_atan2_f(gy, gx) as f64 + 2.0 * PI) as f32),
-        )
+/// `floor` of a finite double as an integer (VLFeat's `vl_floor_d`).
+#[inline]
+fn floor_i64(x: f64) -> i64 {
+    let t = x as i64;
+    if (t as f64) > x {
+        t - 1
+    } else {
+        t
     }
+}
+
+/// Computes the gradient of octave rows `y0..y1` of a Gaussian level held for band rows
+/// `first_row..first_row + rows` into `out` (`2 * w` values per row). One-sided differences
+/// on the octave border, central differences inside (VLFeat's `update_gradient`).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gradient_rows(
+    level: &[f32],
+    w: usize,
+    h: usize,
+    first_row: usize,
+    y0: usize,
+    y1: usize,
+    out: &mut [f32],
+    threads: usize,
+) {
+    use rayon::prelude::*;
+    if w < 2 || h < 2 || y1 <= y0 {
+        return;
+    }
+    let two_pi = (2.0 * PI) as f32;
+    let row_of = |y: usize| {
+        let r = y.saturating_sub(first_row);
+        level.get(r * w..r * w + w).unwrap_or(&[])
+    };
+    let chunk = ((y1 - y0) / (threads * 4).max(1)).max(1);
+    out[..2 * w * (y1 - y0)]
+        .par_chunks_mut(2 * w * chunk)
+        .enumerate()
+        .for_each(|(ci, rows)| {
+            for (ri, o) in rows.chunks_exact_mut(2 * w).enumerate() {
+                let y = y0 + ci * chunk + ri;
+                let cur = row_of(y);
+                let up = row_of(y.saturating_sub(1));
+                let down = row_of((y + 1).min(h - 1));
+                if cur.len() != w || up.len() != w || down.len() != w {
+                    o.fill(0.0);
+                    continue;
+                }
+                let (yscale, up, down) = if y == 0 {
+                    (1.0f32, cur, down)
+                } else if y == h - 1 {
+                    (1.0f32, up, cur)
+                } else {
+                    (0.5f32, up, down)
+                };
+                for x in 0..w {
+                    let gx = if x == 0 {
+                        cur[1] - cur[0]
+                    } else if x == w - 1 {
+                        cur[w - 1] - cur[w - 2]
+                    } else {
+                        0.5 * (cur[x + 1] - cur[x - 1])
+                    };
+                    let d = down[x] - up[x];
+                    let gy = if yscale == 1.0 { d } else { 0.5 * d };
+                    o[2 * x] = fast_sqrt_f(gx * gx + gy * gy);
+                    let a = (fast_atan2_f(gy, gx) as f64 + 2.0 * PI) as f32;
+                    o[2 * x + 1] = if a > two_pi { a - two_pi } else { a };
+                }
+            }
+        });
 }
 
 /// Keypoint geometry in octave coordinates, as VLFeat stores it (single precision).
@@ -92,7 +153,7 @@ pub(crate) struct OctaveKeypoint {
 /// Up to four orientations (radians), the local maxima of the smoothed 36-bin histogram that
 /// reach 80 % of the highest one, in bin order. Returns how many were written.
 pub(crate) fn orientations(
-    level: &LevelView<'_>,
+    level: &GradView<'_>,
     k: &OctaveKeypoint,
     angles: &mut [f64; 4],
 ) -> usize {
@@ -116,9 +177,9 @@ pub(crate) fn orientations(
                 continue;
             }
             let wgt = fast_expn(table, r2 / (2.0 * sigmaw * sigmaw));
-            let (m, ang) = level.gradient((xi + xs) as usize, (yi + ys) as usize);
+            let (m, ang) = level.at((xi + xs) as usize, (yi + ys) as usize);
             let fbin = NBINS as f64 * ang as f64 / (2.0 * PI);
-            let bin = (fbin - 0.5).floor() as i64;
+            let bin = floor_i64(fbin - 0.5);
             let rbin = fbin - bin as f64 - 0.5;
             let n = NBINS as i64;
             hist[((bin + n) % n) as usize] += (1.0 - rbin) * m as f64 * wgt;
@@ -169,7 +230,7 @@ fn normalize_l2(d: &mut [f32; 128]) -> f32 {
 /// VLFeat's float descriptor (its own bin order: orientation fastest, then x, then y).
 /// Returns `false` (descriptor left zero) when the keypoint is outside the level.
 pub(crate) fn raw_descriptor(
-    level: &LevelView<'_>,
+    level: &GradView<'_>,
     k: &OctaveKeypoint,
     angle0: f64,
     descr: &mut [f32; 128],
@@ -188,50 +249,104 @@ pub(crate) fn raw_descriptor(
     let table = expn();
     let wsigma = (NBP / 2) as f32;
     let win_den = 2.0 * wsigma as f64 * wsigma as f64;
-    let half = (NBP / 2) as i64;
-    for dyi in (-big_w).max(1 - yi)..=big_w.min(h - yi - 2) {
+    let half = (NBP / 2) as i32;
+    let (x_lo, x_hi) = ((-big_w).max(1 - xi), big_w.min(w - xi - 2));
+    let (y_lo, y_hi) = ((-big_w).max(1 - yi), big_w.min(h - yi - 2));
+    if x_lo > x_hi || y_lo > y_hi {
+        return false;
+    }
+    let dxs: Vec<f32> = (x_lo..=x_hi)
+        .map(|dxi| ((xi + dxi) as f64 - k.x) as f32)
+        .collect();
+    let two_pi = (2.0 * PI) as f32;
+    // Multiplying by the double reciprocal instead of dividing changes the double result by at
+    // most one ulp, which survives the rounding to f32 only with probability ~2^-29.
+    let inv_sbp = 1.0 / sbp;
+    let nt_scale = NBO as f64 / (2.0 * PI);
+    let inv_win_den = 1.0 / win_den;
+    // samples reach a bin only for nx, ny in [-2.5, 2.5): per row, the dx interval of that
+    // rotated square (plus one pixel of margin; the exact test below decides)
+    let lim = (half as f64 + 0.5) * sbp;
+    let slab = |c: f64, off: f64| -> (f64, f64) {
+        // { dx : -lim <= c dx + off < lim }
+        if c.abs() < 1e-12 {
+            if off.abs() <= lim {
+                (f64::NEG_INFINITY, f64::INFINITY)
+            } else {
+                (f64::INFINITY, f64::NEG_INFINITY)
+            }
+        } else {
+            let (a, b) = ((-lim - off) / c, (lim - off) / c);
+            (a.min(b), a.max(b))
+        }
+    };
+    for dyi in y_lo..=y_hi {
         let dy = ((yi + dyi) as f64 - k.y) as f32;
-        for dxi in (-big_w).max(1 - xi)..=big_w.min(w - xi - 2) {
-            let dx = ((xi + dxi) as f64 - k.x) as f32;
-            let nx = ((ct0 * dx as f64 + st0 * dy as f64) / sbp) as f32;
-            let ny = ((-st0 * dx as f64 + ct0 * dy as f64) / sbp) as f32;
-            let binx = (nx as f64 - 0.5) as f32;
-            let biny = (ny as f64 - 0.5) as f32;
-            let binx = binx.floor() as i64;
-            let biny = biny.floor() as i64;
-            // the sample reaches a bin only if binx or binx + 1 lies in [-2, 2): skip early
+        let sdy = st0 * dy as f64;
+        let cdy = ct0 * dy as f64;
+        let row = level.row((yi + dyi) as usize);
+        let (a1, b1) = slab(ct0, sdy);
+        let (a2, b2) = slab(-st0, cdy);
+        let (lo, hi) = (a1.max(a2) - 1.0, b1.min(b2) + 1.0);
+        if lo > hi {
+            continue;
+        }
+        // dx = xi + dxi - k.x and dxs[j] is dx for dxi = x_lo + j
+        let base_dx = (xi + x_lo) as f64 - k.x;
+        let j0 = (lo - base_dx).ceil().max(0.0);
+        let j1 = (hi - base_dx).floor().min((dxs.len() - 1) as f64);
+        if j0 > j1 {
+            continue;
+        }
+        let (j0, j1) = (j0 as usize, j1 as usize);
+        for (j, &dx) in dxs.iter().enumerate().take(j1 + 1).skip(j0) {
+            let nx = ((ct0 * dx as f64 + sdy) * inv_sbp) as f32;
+            let ny = ((-st0 * dx as f64 + cdy) * inv_sbp) as f32;
+            let binx = floor_i32((nx as f64 - 0.5) as f32);
+            let biny = floor_i32((ny as f64 - 0.5) as f32);
             if binx < -half - 1 || binx >= half || biny < -half - 1 || biny >= half {
                 continue;
             }
-            let (m, angle) = level.gradient_interior((xi + dxi) as usize, (yi + dyi) as usize);
-            let theta = mod_2pi_f((angle as f64 - angle0) as f32);
-            let nt = (NBO as f64 * theta as f64 / (2.0 * PI)) as f32;
-            let win = fast_expn(table, (nx * nx + ny * ny) as f64 / win_den) as f32;
-            let bint = nt.floor() as i64;
+            let px = (xi + x_lo) as usize + j;
+            let (Some(&m), Some(&angle)) = (row.get(2 * px), row.get(2 * px + 1)) else {
+                continue;
+            };
+            // angle and angle0 are both in [0, 2 pi]
+            let mut theta = (angle as f64 - angle0) as f32;
+            if theta > two_pi {
+                theta -= two_pi;
+            }
+            if theta < 0.0 {
+                theta += two_pi;
+            }
+            let nt = (theta as f64 * nt_scale) as f32;
+            let win = fast_expn(table, (nx * nx + ny * ny) as f64 * inv_win_den) as f32;
+            let bint = nt as i32;
             let rbinx = (nx as f64 - (binx as f64 + 0.5)) as f32;
             let rbiny = (ny as f64 - (biny as f64 + 0.5)) as f32;
             let rbint = nt - bint as f32;
-            for dbinx in 0..2i64 {
-                let bx = binx + dbinx;
+            let ax = [(1.0 - rbinx).abs(), (0.0 - rbinx).abs()];
+            let ay = [(1.0 - rbiny).abs(), (0.0 - rbiny).abs()];
+            let at = [(1.0 - rbint).abs(), (0.0 - rbint).abs()];
+            let t0 = (bint as usize) % NBO;
+            let t1 = (bint as usize + 1) % NBO;
+            let wm = win * m;
+            for (dbx, &axv) in ax.iter().enumerate() {
+                let bx = binx + dbx as i32;
                 if bx < -half || bx >= half {
                     continue;
                 }
-                for dbiny in 0..2i64 {
-                    let by = biny + dbiny;
+                let wx = wm * axv;
+                for (dby, &ayv) in ay.iter().enumerate() {
+                    let by = biny + dby as i32;
                     if by < -half || by >= half {
                         continue;
                     }
-                    for dbint in 0..2i64 {
-                        let weight = win
-                            * m
-                            * (1.0 - dbinx as f32 - rbinx).abs()
-                            * (1.0 - dbiny as f32 - rbiny).abs()
-                            * (1.0 - dbint as f32 - rbint).abs();
-                        let t = ((bint + dbint).rem_euclid(NBO as i64)) as usize;
-                        let idx = t + NBO * (bx + half) as usize + NBO * NBP * (by + half) as usize;
-                        if let Some(slot) = descr.get_mut(idx) {
-                            *slot += weight;
-                        }
+                    let wxy = wx * ayv;
+                    let base = NBO * (bx + half) as usize + NBO * NBP * (by + half) as usize;
+                    if let Some(cell) = descr.get_mut(base..base + NBO) {
+                        cell[t0] += wxy * at[0];
+                        cell[t1] += wxy * at[1];
                     }
                 }
             }
@@ -326,8 +441,10 @@ mod tests {
         // intensity increases along +x: gradient angle 0 -> orientation near 0 (or 2 pi)
         let (w, h) = (41, 41);
         let data: Vec<f32> = (0..w * h).map(|i| (i % w) as f32 * 0.01).collect();
-        let level = LevelView {
-            data: &data,
+        let mut g = vec![0f32; 2 * w * h];
+        gradient_rows(&data, w, h, 0, 0, h, &mut g, 1);
+        let level = GradView {
+            data: &g,
             width: w,
             height: h,
             first_row: 0,
@@ -344,12 +461,19 @@ mod tests {
         assert!(d < 0.1, "angle {}", a[0]);
         // ramp along +y (image down): angle pi/2
         let data: Vec<f32> = (0..w * h).map(|i| (i / w) as f32 * 0.01).collect();
-        let level = LevelView {
-            data: &data,
-            ..level
-        };
+        let mut g2 = vec![0f32; 2 * w * h];
+        gradient_rows(&data, w, h, 0, 0, h, &mut g2, 1);
+        let level = GradView { data: &g2, ..level };
         let n = orientations(&level, &k, &mut a);
         assert!(n >= 1);
         assert!((a[0] - PI / 2.0).abs() < 0.1, "angle {}", a[0]);
+    }
+
+    #[test]
+    fn floors() {
+        for v in [-2.5f32, -2.0, -0.1, 0.0, 0.3, 1.0, 7.9] {
+            assert_eq!(floor_i32(v), v.floor() as i32);
+            assert_eq!(floor_i64(v as f64), (v as f64).floor() as i64);
+        }
     }
 }

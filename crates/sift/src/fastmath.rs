@@ -27,7 +27,8 @@ pub(crate) fn fast_expn(table: &[f64; EXPN_SZ + 1], x: f64) -> f64 {
         return 0.0;
     }
     let x = x.max(0.0) * (EXPN_SZ as f64 / EXPN_MAX);
-    let i = x.floor() as usize;
+    // x >= 0: truncation is floor
+    let i = x as usize;
     let r = x - i as f64;
     let a = table[i.min(EXPN_SZ)];
     let b = table[(i + 1).min(EXPN_SZ)];
@@ -82,6 +83,7 @@ pub(crate) fn fast_sqrt_f(x: f32) -> f32 {
 }
 
 /// VLFeat's `vl_mod_2pi_f` (for arguments of small magnitude).
+#[cfg(test)]
 #[inline]
 pub(crate) fn mod_2pi_f(mut x: f32) -> f32 {
     let two_pi = (2.0 * PI) as f32;
@@ -98,6 +100,7 @@ pub(crate) fn mod_2pi_f(mut x: f32) -> f32 {
 }
 
 /// Gradient angle as VLFeat stores it: `mod_2pi(fast_atan2(gy, gx) + 2 pi)`, in `[0, 2 pi]`.
+#[cfg(test)]
 #[inline]
 pub(crate) fn gradient_angle(gx: f32, gy: f32) -> f32 {
     mod_2pi_f((fast_atan2_f(gy, gx) as f64 + 2.0 * PI) as f32)
@@ -136,6 +139,17 @@ mod tests {
             assert!((fast_sqrt_f(x) - x.sqrt()).abs() / x.sqrt() < 1e-5);
         }
         assert_eq!(fast_sqrt_f(0.0), 0.0);
+    }
+
+    #[test]
+    fn gradient_angle_in_range() {
+        for k in 0..720 {
+            let a = (k as f64 / 2.0).to_radians();
+            let g = gradient_angle(a.cos() as f32, a.sin() as f32);
+            assert!((0.0..=(2.0 * PI) as f32).contains(&g));
+            let d = (g as f64 - a).abs();
+            assert!(d.min(2.0 * PI - d) < 0.0062, "a={a} g={g}");
+        }
     }
 
     #[test]

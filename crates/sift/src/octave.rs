@@ -4,7 +4,7 @@
 
 use rayon::prelude::*;
 
-use crate::descriptor::{self, LevelView, OctaveKeypoint, MAGNIF, ORIENT_WINDOW};
+use crate::descriptor::{self, GradView, OctaveKeypoint, MAGNIF, ORIENT_WINDOW};
 use crate::gauss::{self, Kernel};
 use crate::Normalization;
 
@@ -162,6 +162,7 @@ pub(crate) enum BaseSource<'a> {
 pub(crate) struct BandBuffers {
     pub ring: [Vec<f32>; 4],
     pub temp: Vec<f32>,
+    pub grad: Vec<f32>,
 }
 
 /// Settings for orientation and descriptors.
@@ -451,7 +452,7 @@ pub(crate) fn process_octave(
 ) {
     let (w, h) = (geom.w, geom.h);
     let halo = space.halo_rows(first);
-    let rows_fit = budget_bytes / (5 * 4 * w.max(1));
+    let rows_fit = budget_bytes / (7 * 4 * w.max(1));
     let core = if rows_fit >= h {
         h
     } else {
@@ -492,7 +493,7 @@ pub(crate) fn process_octave(
         let smooth_level = |bufs: &mut BandBuffers, lvl: i32| {
             let k = &space.level_kernels[(lvl - space.s_min - 1) as usize];
             let (src_i, dst_i) = (slot(lvl - 1), slot(lvl));
-            let BandBuffers { ring, temp } = bufs;
+            let BandBuffers { ring, temp, .. } = bufs;
             gauss::vertical(&ring[src_i], temp, w, rows, k, threads);
             gauss::horizontal(temp, &mut ring[dst_i], w, rows, k, threads);
         };
@@ -531,28 +532,35 @@ pub(crate) fn process_octave(
             } else {
                 Vec::new()
             };
-            let level = LevelView {
-                data: g[1],
-                width: w,
-                height: h,
-                first_row: a,
-            };
             let xper = geom.xper();
-            let results: Vec<(bool, Vec<LevelFeature>)> = cands
+            let kps: Vec<RawKeypoint> = cands
                 .par_iter()
-                .map(|&c| {
-                    let Some(kp) = refine(&dog, c, s, geom, space, th) else {
-                        return (false, Vec::new());
-                    };
-                    (true, describe(&level, &kp, xper, settings))
-                })
+                .filter_map(|&c| refine(&dog, c, s, geom, space, th))
                 .collect();
+            let mut results: Vec<Vec<LevelFeature>> = Vec::new();
+            if !kps.is_empty() {
+                // gradient rows reached by the windows of these keypoints
+                let reach = halo.min(h);
+                let ys = kps.iter().map(|k| (k.y as f64 / xper + 0.5) as usize);
+                let gy0 = ys.clone().min().unwrap_or(0).saturating_sub(reach).max(a);
+                let gy1 = (ys.max().unwrap_or(0) + reach + 1).min(b);
+                bufs.grad.resize(2 * w * (gy1 - gy0), 0.0);
+                descriptor::gradient_rows(g[1], w, h, a, gy0, gy1, &mut bufs.grad, threads);
+                let gv = GradView {
+                    data: &bufs.grad,
+                    width: w,
+                    height: h,
+                    first_row: gy0,
+                };
+                results = kps
+                    .par_iter()
+                    .map(|kp| describe(&gv, kp, xper, settings))
+                    .collect();
+            }
             let out = &mut levels[(s - space.s_min - 1) as usize];
-            for (found, feats) in results {
-                if found {
-                    out.num_keypoints += 1;
-                    out.features.extend(feats);
-                }
+            out.num_keypoints += kps.len();
+            for feats in results {
+                out.features.extend(feats);
             }
         }
         if let Some(nb) = next_base.as_deref_mut() {
@@ -572,7 +580,7 @@ pub(crate) fn process_octave(
 
 /// Orientations and descriptors of one keypoint.
 fn describe(
-    level: &LevelView<'_>,
+    level: &GradView<'_>,
     kp: &RawKeypoint,
     xper: f64,
     settings: DescribeSettings,

@@ -1,0 +1,61 @@
+//! Times feature extraction on one image and prints one JSON line.
+//!
+//! `bench_sift IMAGE [--threads N] [--reps N] [--width W --height H] [--max-features N]`
+//!
+//! `--width/--height` resize the decoded image first (e.g. 3840x2160 from a 1280x720 frame).
+//! The reported peak memory is the process's `VmHWM` (Linux).
+
+use std::path::Path;
+use std::time::Instant;
+
+use mapdelta_sift::{Extractor, GreyImage, SiftOptions};
+
+fn vm_hwm_kib() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse().ok()
+}
+
+fn main() -> Result<(), String> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let path = args.first().ok_or("usage: bench_sift IMAGE [options]")?;
+    let get = |name: &str| -> Option<usize> {
+        args.iter()
+            .position(|a| a == name)
+            .and_then(|i| args.get(i + 1))
+            .and_then(|v| v.parse().ok())
+    };
+    let threads = get("--threads").unwrap_or(1);
+    let reps = get("--reps").unwrap_or(3).max(1);
+    let mut img = GreyImage::open(Path::new(path)).map_err(|e| e.to_string())?;
+    if let (Some(w), Some(h)) = (get("--width"), get("--height")) {
+        img = img.resize(w, h);
+    }
+    let opts = SiftOptions {
+        num_threads: threads,
+        max_image_size: img.width().max(img.height()).max(1),
+        max_num_features: get("--max-features").unwrap_or(1 << 30),
+        ..SiftOptions::default()
+    };
+    let mut ex = Extractor::new(opts).map_err(|e| e.to_string())?;
+    let mut times = Vec::new();
+    let mut n = 0;
+    for _ in 0..reps {
+        let t = Instant::now();
+        let f = ex.extract(&img).map_err(|e| e.to_string())?;
+        times.push(t.elapsed().as_secs_f64());
+        n = f.len();
+    }
+    times.sort_by(f64::total_cmp);
+    println!(
+        "{{\"impl\":\"mapdelta-sift\",\"width\":{},\"height\":{},\"threads\":{},\"features\":{},\"median_s\":{:.4},\"min_s\":{:.4},\"peak_rss_mib\":{:.1}}}",
+        img.width(),
+        img.height(),
+        threads,
+        n,
+        times[times.len() / 2],
+        times[0],
+        vm_hwm_kib().unwrap_or(0) as f64 / 1024.0
+    );
+    Ok(())
+}
