@@ -11,8 +11,8 @@ use crate::error::DetectError;
 use crate::features::FrameFeatures;
 use crate::matching::{directed_match, MatchConfig, MatchResult};
 use crate::projection::{
-    project_map_with_covariance, PoseCovariance, PoseUncertainty, Projection, ProjectionConfig,
-    RadiusMode,
+    project_map_with_covariance, reproject, PoseCovariance, PoseUncertainty, Projection,
+    ProjectionConfig, RadiusMode,
 };
 use crate::refine::{refine_pose, CamFromWorld, Correspondence, RefineConfig, Refinement};
 use crate::regions::{change_regions, ChangeRegion, RegionConfig};
@@ -35,6 +35,11 @@ pub struct FrameConfig {
     pub second_pass_covariance_scale: f64,
     /// Change regions.
     pub regions: RegionConfig,
+    /// At most this many features (an even stride through them) take part in the first,
+    /// wide-radius pass, whose only job is to give refinement enough matches; every feature
+    /// takes part in the second pass. 0 = all. If refinement is not accepted, the first pass
+    /// is repeated with all features so the result always covers the whole frame.
+    pub first_pass_max_features: usize,
 }
 
 impl Default for FrameConfig {
@@ -52,6 +57,7 @@ impl Default for FrameConfig {
             },
             second_pass_covariance_scale: 4.0,
             regions: RegionConfig::default(),
+            first_pass_max_features: 2000,
         }
     }
 }
@@ -163,13 +169,44 @@ pub fn detect_frame<D: AsRef<[u8]>>(
     let mut projection = project_map_with_covariance(map, camera, reported, &cov, &cfg.projection)?;
     timings.projection_us = micros(t);
 
+    // First pass: all features, or an even stride of them when refinement will follow.
     let t = Instant::now();
+    let n = features.len();
+    let subsample =
+        cfg.refine_enabled && cfg.first_pass_max_features > 0 && n > cfg.first_pass_max_features;
+    let (first_features, first_index): (std::borrow::Cow<'_, FrameFeatures>, Option<Vec<u32>>) =
+        if subsample {
+            let stride = n.div_ceil(cfg.first_pass_max_features);
+            let idx: Vec<u32> = (0..n).step_by(stride).map(|i| i as u32).collect();
+            let sub = FrameFeatures {
+                keypoints: idx
+                    .iter()
+                    .filter_map(|&i| features.keypoints.get(i as usize).copied())
+                    .collect(),
+                descriptors: idx
+                    .iter()
+                    .filter_map(|&i| features.descriptors.get(i as usize).copied())
+                    .collect(),
+            };
+            (std::borrow::Cow::Owned(sub), Some(idx))
+        } else {
+            (std::borrow::Cow::Borrowed(features), None)
+        };
     let mut matches = directed_match(
         &projection.points,
         map.descriptors(),
-        features,
+        &first_features,
         &cfg.matching,
     )?;
+    // Back to the frame's feature indices.
+    if let Some(idx) = &first_index {
+        for m in &mut matches.matches {
+            m.feature_index = idx
+                .get(m.feature_index as usize)
+                .copied()
+                .unwrap_or(u32::MAX);
+        }
+    }
     timings.matching_us = micros(t);
     let first_pass_matches = matches.matches.len();
 
@@ -190,7 +227,7 @@ pub fn detect_frame<D: AsRef<[u8]>>(
                 radius: cfg.second_pass_radius,
                 ..cfg.projection.clone()
             };
-            projection = project_map_with_covariance(map, camera, &r.pose, &scaled, &second_cfg)?;
+            projection = reproject(&projection, map, camera, &r.pose, &scaled, &second_cfg)?;
             matches = directed_match(
                 &projection.points,
                 map.descriptors(),
@@ -202,6 +239,17 @@ pub fn detect_frame<D: AsRef<[u8]>>(
             second_pass = true;
         }
         refinement = Some(r);
+    }
+    if first_index.is_some() && !second_pass {
+        // Refinement failed: the final result must cover every feature.
+        let t = Instant::now();
+        matches = directed_match(
+            &projection.points,
+            map.descriptors(),
+            features,
+            &cfg.matching,
+        )?;
+        timings.matching_us += micros(t);
     }
 
     let t = Instant::now();

@@ -2,9 +2,9 @@
 //! search circle (projected pixel, radius from the pose uncertainty) contains it.
 //!
 //! Steps (see `docs/detect.md`):
-//! 1. Bucket the projected points in a pixel grid: a point goes into every cell its search
-//!    circle's bounding box touches, so a feature needs to look at one cell only, whatever the
-//!    radii (a radius larger than a cell just spans more cells).
+//! 1. Bucket the projected points in a pixel grid by the cell of their centre, keeping the
+//!    largest radius per cell; a feature visits the cells within that radius of it (a radius
+//!    larger than a cell just means more cells are visited).
 //! 2. For each feature, take the points of its cell whose circle contains it (`|f - p|² <= r²`),
 //!    compute squared L2 descriptor distances and keep the best two.
 //! 3. Accept the best when `d1² <= max_distance_sq` and Lowe's ratio test passes in squared
@@ -115,8 +115,8 @@ pub enum UnmatchedReason {
 pub struct MatchStats {
     /// Projected points placed in the grid.
     pub points_bucketed: u32,
-    /// Grid entries (a point appears once per cell its circle touches).
-    pub grid_entries: u32,
+    /// Cells of the grid.
+    pub grid_cells: u32,
     /// Descriptor distances computed.
     pub distances_computed: u64,
     /// Features accepted by the tests with exactly one candidate (no ratio test possible).
@@ -139,21 +139,62 @@ pub struct MatchResult {
     pub stats: MatchStats,
 }
 
-/// Grid of projected points over their search circles' bounding box.
+/// Grid of projected points, bucketed by the cell of their centre.
+///
+/// Cache layout: the points are renumbered ("local" index) in row-major order of the cell
+/// holding their centre, and their positions, radii and indices are stored contiguously in that
+/// order (structure of arrays), so a cell's points are one contiguous range and the points of
+/// a row of cells are one range too. Each cell records the largest radius among its points: a
+/// feature visits only the cells whose rectangle lies within that radius of it, and tests
+/// their points with the exact circle. Features are visited in cell order as well, so
+/// consecutive features look at the same, already cached, neighbourhood. Building is O(n)
+/// (one counting sort), whatever the radii.
 struct Grid {
     x0: f32,
     y0: f32,
+    cell: f32,
     inv_cell: f32,
     cols: usize,
     rows: usize,
-    /// CSR offsets, `cols * rows + 1`.
+    /// Largest radius of all points.
+    max_radius: f32,
+    /// Local index range of cell `c`: `starts[c]..starts[c + 1]`.
     starts: Vec<u32>,
-    /// Projected indices per cell.
-    entries: Vec<u32>,
+    /// Largest radius in each cell (`-1` for an empty cell).
+    cell_max_radius: Vec<f32>,
+    /// Per local index: centre x, centre y, radius², projected index, map index.
+    xs: Vec<f32>,
+    ys: Vec<f32>,
+    r2: Vec<f32>,
+    pidx: Vec<u32>,
+    midx: Vec<u32>,
 }
 
-/// Upper bound on grid cells (the cell size grows if the circles cover a larger area).
+/// Upper bound on grid cells (the cell size grows if the points spread over a larger area).
 const MAX_GRID_CELLS: f32 = 1_048_576.0;
+
+/// Stable counting sort of `(item, key)` pairs by key (< `n_keys`): the items in key order.
+fn counting_sort(keys: &[(u32, usize)], n_keys: usize) -> Vec<u32> {
+    let mut counts = vec![0u32; n_keys + 1];
+    for &(_, k) in keys {
+        if let Some(c) = counts.get_mut(k + 1) {
+            *c += 1;
+        }
+    }
+    for i in 1..counts.len() {
+        counts[i] += counts[i - 1];
+    }
+    let mut out = vec![0u32; keys.len()];
+    for &(item, k) in keys {
+        if let Some(slot) = counts.get_mut(k) {
+            if let Some(o) = out.get_mut(*slot as usize) {
+                *o = item;
+            }
+            *slot += 1;
+        }
+    }
+    out
+}
 
 impl Grid {
     fn build(projected: &[ProjectedPoint], radii: &[f32], cell_size_px: f32) -> Grid {
@@ -161,95 +202,146 @@ impl Grid {
         let mut y_min = f32::INFINITY;
         let mut x_max = f32::NEG_INFINITY;
         let mut y_max = f32::NEG_INFINITY;
+        let mut max_radius: f32 = 0.0;
         for (p, &r) in projected.iter().zip(radii) {
             if r.is_nan() {
                 continue;
             }
-            x_min = x_min.min(p.pixel_px[0] - r);
-            y_min = y_min.min(p.pixel_px[1] - r);
-            x_max = x_max.max(p.pixel_px[0] + r);
-            y_max = y_max.max(p.pixel_px[1] + r);
+            x_min = x_min.min(p.pixel_px[0]);
+            y_min = y_min.min(p.pixel_px[1]);
+            x_max = x_max.max(p.pixel_px[0]);
+            y_max = y_max.max(p.pixel_px[1]);
+            max_radius = max_radius.max(r);
         }
+        let mut grid = Grid {
+            x0: 0.0,
+            y0: 0.0,
+            cell: 1.0,
+            inv_cell: 1.0,
+            cols: 0,
+            rows: 0,
+            max_radius,
+            starts: vec![0],
+            cell_max_radius: Vec::new(),
+            xs: Vec::new(),
+            ys: Vec::new(),
+            r2: Vec::new(),
+            pidx: Vec::new(),
+            midx: Vec::new(),
+        };
         if x_min > x_max || y_min > y_max {
-            return Grid {
-                x0: 0.0,
-                y0: 0.0,
-                inv_cell: 1.0,
-                cols: 0,
-                rows: 0,
-                starts: vec![0],
-                entries: Vec::new(),
-            };
+            return grid;
         }
         let area = (x_max - x_min).max(1.0) * (y_max - y_min).max(1.0);
         let cell = cell_size_px.max((area / MAX_GRID_CELLS).sqrt());
-        let inv_cell = 1.0 / cell;
-        let cols = (((x_max - x_min) * inv_cell).floor() as usize + 1).max(1);
-        let rows = (((y_max - y_min) * inv_cell).floor() as usize + 1).max(1);
-        let cell_range = |lo: f32, hi: f32, origin: f32, n: usize| -> (usize, usize) {
-            let a = ((lo - origin) * inv_cell).floor().max(0.0) as usize;
-            let b = ((hi - origin) * inv_cell).floor().max(0.0) as usize;
-            (a.min(n - 1), b.min(n - 1))
-        };
-        // Counting pass, then fill (CSR).
-        let mut counts = vec![0u32; cols * rows + 1];
-        for (p, &r) in projected.iter().zip(radii) {
-            if r.is_nan() {
+        grid.x0 = x_min;
+        grid.y0 = y_min;
+        grid.cell = cell;
+        grid.inv_cell = 1.0 / cell;
+        grid.cols = (((x_max - x_min) * grid.inv_cell).floor() as usize + 1).max(1);
+        grid.rows = (((y_max - y_min) * grid.inv_cell).floor() as usize + 1).max(1);
+        let n_cells = grid.cols * grid.rows;
+
+        let keyed: Vec<(u32, usize)> = projected
+            .iter()
+            .zip(radii)
+            .enumerate()
+            .filter(|(_, (_, r))| !r.is_nan())
+            .map(|(i, (p, _))| (i as u32, grid.cell_of(p.pixel_px[0], p.pixel_px[1])))
+            .collect();
+        let order = counting_sort(&keyed, n_cells);
+        let n = order.len();
+        grid.xs.reserve_exact(n);
+        grid.ys.reserve_exact(n);
+        grid.r2.reserve_exact(n);
+        grid.pidx.reserve_exact(n);
+        grid.midx.reserve_exact(n);
+        let mut counts = vec![0u32; n_cells + 1];
+        grid.cell_max_radius = vec![-1.0; n_cells];
+        for &pi in &order {
+            let (Some(p), Some(&r)) = (projected.get(pi as usize), radii.get(pi as usize)) else {
                 continue;
+            };
+            let c = grid.cell_of(p.pixel_px[0], p.pixel_px[1]);
+            if let (Some(k), Some(m)) = (counts.get_mut(c + 1), grid.cell_max_radius.get_mut(c)) {
+                *k += 1;
+                *m = m.max(r);
             }
-            let (cx0, cx1) = cell_range(p.pixel_px[0] - r, p.pixel_px[0] + r, x_min, cols);
-            let (cy0, cy1) = cell_range(p.pixel_px[1] - r, p.pixel_px[1] + r, y_min, rows);
-            for cy in cy0..=cy1 {
-                for cx in cx0..=cx1 {
-                    counts[cy * cols + cx + 1] += 1;
-                }
-            }
+            grid.xs.push(p.pixel_px[0]);
+            grid.ys.push(p.pixel_px[1]);
+            grid.r2.push(r * r);
+            grid.pidx.push(pi);
+            grid.midx.push(p.map_index);
         }
         for i in 1..counts.len() {
             counts[i] += counts[i - 1];
         }
-        let total = counts[cols * rows] as usize;
-        let mut entries = vec![0u32; total];
-        let mut fill = counts.clone();
-        for (i, (p, &r)) in projected.iter().zip(radii).enumerate() {
-            if r.is_nan() {
-                continue;
-            }
-            let (cx0, cx1) = cell_range(p.pixel_px[0] - r, p.pixel_px[0] + r, x_min, cols);
-            let (cy0, cy1) = cell_range(p.pixel_px[1] - r, p.pixel_px[1] + r, y_min, rows);
-            for cy in cy0..=cy1 {
-                for cx in cx0..=cx1 {
-                    let slot = &mut fill[cy * cols + cx];
-                    entries[*slot as usize] = i as u32;
-                    *slot += 1;
-                }
-            }
-        }
-        Grid {
-            x0: x_min,
-            y0: y_min,
-            inv_cell,
-            cols,
-            rows,
-            starts: counts,
-            entries,
-        }
+        grid.starts = counts;
+        grid
     }
 
-    /// Projected indices bucketed in the cell containing (x, y); empty outside the grid.
-    fn cell(&self, x: f32, y: f32) -> &[u32] {
+    /// Cell of a point centre (clamped into the grid; centres are inside by construction).
+    fn cell_of(&self, x: f32, y: f32) -> usize {
+        let cx = (((x - self.x0) * self.inv_cell).floor().max(0.0) as usize).min(self.cols - 1);
+        let cy = (((y - self.y0) * self.inv_cell).floor().max(0.0) as usize).min(self.rows - 1);
+        cy * self.cols + cx
+    }
+
+    /// Sort key of a feature: its cell, clamped into the grid (only the visiting order).
+    fn sort_key(&self, x: f32, y: f32) -> Option<usize> {
         if !(x.is_finite() && y.is_finite()) || self.cols == 0 {
-            return &[];
+            return None;
         }
-        let fx = ((x - self.x0) * self.inv_cell).floor();
-        let fy = ((y - self.y0) * self.inv_cell).floor();
-        if fx < 0.0 || fy < 0.0 || fx >= self.cols as f32 || fy >= self.rows as f32 {
-            return &[];
+        Some(self.cell_of(x, y))
+    }
+
+    /// Calls `f(local range)` for every run of consecutive cells that may hold a point whose
+    /// circle contains (x, y).
+    fn for_each_candidate_range(&self, x: f32, y: f32, mut f: impl FnMut(usize, usize)) {
+        if !(x.is_finite() && y.is_finite()) || self.cols == 0 {
+            return;
         }
-        let c = fy as usize * self.cols + fx as usize;
-        match (self.starts.get(c), self.starts.get(c + 1)) {
-            (Some(&a), Some(&b)) => self.entries.get(a as usize..b as usize).unwrap_or(&[]),
-            _ => &[],
+        let r = self.max_radius;
+        let lo_x = ((x - r - self.x0) * self.inv_cell).floor();
+        let hi_x = ((x + r - self.x0) * self.inv_cell).floor();
+        let lo_y = ((y - r - self.y0) * self.inv_cell).floor();
+        let hi_y = ((y + r - self.y0) * self.inv_cell).floor();
+        let (cols, rows) = (self.cols as f32, self.rows as f32);
+        if hi_x < 0.0 || hi_y < 0.0 || lo_x >= cols || lo_y >= rows {
+            return;
+        }
+        let cx0 = lo_x.max(0.0) as usize;
+        let cx1 = (hi_x.min(cols - 1.0)) as usize;
+        let cy0 = lo_y.max(0.0) as usize;
+        let cy1 = (hi_y.min(rows - 1.0)) as usize;
+        for cy in cy0..=cy1 {
+            let y_lo = self.y0 + cy as f32 * self.cell;
+            let ddy = (y_lo - y).max(0.0).max(y - (y_lo + self.cell));
+            let mut run: Option<(usize, usize)> = None;
+            for cx in cx0..=cx1 {
+                let c = cy * self.cols + cx;
+                let m = self.cell_max_radius.get(c).copied().unwrap_or(-1.0);
+                let x_lo = self.x0 + cx as f32 * self.cell;
+                let ddx = (x_lo - x).max(0.0).max(x - (x_lo + self.cell));
+                // Inclusive, with a little slack for rounding: the exact test follows.
+                let reach = m >= 0.0 && ddx * ddx + ddy * ddy <= m * m * 1.0001 + 1e-3;
+                let (a, b) = (
+                    self.starts.get(c).copied().unwrap_or(0) as usize,
+                    self.starts.get(c + 1).copied().unwrap_or(0) as usize,
+                );
+                match (reach, run) {
+                    (true, Some((ra, _))) => run = Some((ra, b)),
+                    (true, None) => run = Some((a, b)),
+                    (false, Some((ra, rb))) => {
+                        f(ra, rb);
+                        run = None;
+                    }
+                    (false, None) => {}
+                }
+            }
+            if let Some((ra, rb)) = run {
+                f(ra, rb);
+            }
         }
     }
 }
@@ -322,51 +414,72 @@ pub fn directed_match(
         .collect();
     let grid = Grid::build(projected, &radii, cfg.cell_size_px);
     let mut stats = MatchStats {
-        points_bucketed: radii.iter().filter(|r| !r.is_nan()).count() as u32,
-        grid_entries: grid.entries.len() as u32,
+        points_bucketed: grid.xs.len() as u32,
+        grid_cells: (grid.cols * grid.rows) as u32,
         ..MatchStats::default()
     };
 
     let ratio_sq = f64::from(cfg.ratio) * f64::from(cfg.ratio);
     // Per feature: Ok((projected index, distance, single candidate)) or the reason it failed.
     let mut candidate: Vec<Result<(u32, u32, bool), UnmatchedReason>> =
-        Vec::with_capacity(features.len());
+        vec![Err(UnmatchedReason::NoCandidate); features.len()];
+    // Visit features in cell order (cache reuse of the neighbourhood's descriptors).
+    let keyed: Vec<(u32, usize)> = features
+        .keypoints
+        .iter()
+        .enumerate()
+        .filter_map(|(fi, kp)| grid.sort_key(kp.x_px, kp.y_px).map(|c| (fi as u32, c)))
+        .collect();
+    let order = counting_sort(&keyed, grid.cols * grid.rows);
     let mut in_circle: Vec<u32> = Vec::new();
     let mut map_idx: Vec<u32> = Vec::new();
-    for (kp, desc) in features.keypoints.iter().zip(&features.descriptors) {
+    for &fi in &order {
+        let (Some(kp), Some(desc)) = (
+            features.keypoints.get(fi as usize),
+            features.descriptors.get(fi as usize),
+        ) else {
+            continue;
+        };
         in_circle.clear();
         map_idx.clear();
-        for &pi in grid.cell(kp.x_px, kp.y_px) {
-            let (Some(p), Some(&r)) = (projected.get(pi as usize), radii.get(pi as usize)) else {
-                continue;
+        let (x, y) = (kp.x_px, kp.y_px);
+        grid.for_each_candidate_range(x, y, |a, b| {
+            let (Some(xs), Some(ys), Some(r2)) =
+                (grid.xs.get(a..b), grid.ys.get(a..b), grid.r2.get(a..b))
+            else {
+                return;
             };
-            let dx = kp.x_px - p.pixel_px[0];
-            let dy = kp.y_px - p.pixel_px[1];
-            if dx * dx + dy * dy <= r * r {
-                in_circle.push(pi);
-                map_idx.push(p.map_index);
+            for (k, ((&px, &py), &rr)) in xs.iter().zip(ys).zip(r2).enumerate() {
+                let dx = x - px;
+                let dy = y - py;
+                if dx * dx + dy * dy <= rr {
+                    let l = a + k;
+                    in_circle.push(grid.pidx.get(l).copied().unwrap_or(u32::MAX));
+                    map_idx.push(grid.midx.get(l).copied().unwrap_or(u32::MAX));
+                }
             }
-        }
+        });
         if in_circle.is_empty() {
-            candidate.push(Err(UnmatchedReason::NoCandidate));
             continue;
         }
         let b2 = best_two(desc, map_descriptors, &map_idx);
         stats.distances_computed += u64::from(b2.candidates);
         let Some(pos) = b2.best else {
-            candidate.push(Err(UnmatchedReason::NoCandidate));
             continue;
         };
         let single = b2.candidates == 1;
-        if b2.best_distance_sq > cfg.max_distance_sq {
-            candidate.push(Err(UnmatchedReason::DistanceTooLarge));
+        let verdict = if b2.best_distance_sq > cfg.max_distance_sq {
+            Err(UnmatchedReason::DistanceTooLarge)
         } else if !single
             && (f64::from(b2.best_distance_sq) >= ratio_sq * f64::from(b2.second_distance_sq))
         {
-            candidate.push(Err(UnmatchedReason::Ambiguous));
+            Err(UnmatchedReason::Ambiguous)
         } else {
             let pi = in_circle.get(pos as usize).copied().unwrap_or(u32::MAX);
-            candidate.push(Ok((pi, b2.best_distance_sq, single)));
+            Ok((pi, b2.best_distance_sq, single))
+        };
+        if let Some(slot) = candidate.get_mut(fi as usize) {
+            *slot = verdict;
         }
     }
 
@@ -596,7 +709,7 @@ mod tests {
             .unmatched_reasons
             .iter()
             .all(|&x| x == UnmatchedReason::NoCandidate));
-        assert!(r.stats.grid_entries >= 49, "radius 50 spans >= 7x7 cells");
+        assert_eq!(r.stats.points_bucketed, 3);
     }
 
     #[test]

@@ -483,6 +483,84 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
     Ok(out)
 }
 
+/// Re-projects the points of an earlier projection of the same map with a corrected pose and
+/// covariance (the second, tighter pass after refinement). The frustum query and visibility
+/// tests are not repeated: a pose correction of centimetres does not change which points are
+/// candidates; depth and image bounds are re-checked, and points that fail them are dropped.
+pub fn reproject<D: AsRef<[u8]>>(
+    previous: &Projection,
+    map: &Map<D>,
+    camera: &Camera,
+    cam_from_world: &CamFromWorld,
+    cov: &PoseCovariance,
+    cfg: &ProjectionConfig,
+) -> Result<Projection, DetectError> {
+    cfg.validate()?;
+    if !(cam_from_world.translation.iter().all(|v| v.is_finite())
+        && cam_from_world.rotation.coords.iter().all(|v| v.is_finite()))
+    {
+        return Err(DetectError::NonFinite {
+            what: "camera pose",
+        });
+    }
+    if !cov.cov.iter().all(|v| v.is_finite()) {
+        return Err(DetectError::NonFinite {
+            what: "pose covariance",
+        });
+    }
+    let positions = map.positions_enu_m();
+    let r = cam_from_world.rotation_matrix();
+    let r = r.matrix();
+    let t = cam_from_world.translation;
+    let (w, h) = (f64::from(camera.width_px()), f64::from(camera.height_px()));
+    let m = cfg.margin_px;
+    let kp_var = cfg.radius.keypoint_sigma_px().powi(2);
+    let s_tt: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 0).into_owned();
+    let s_tw: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 3).into_owned();
+    let s_ww: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(3, 3).into_owned();
+    let mut out = Projection {
+        points: Vec::with_capacity(previous.points.len()),
+        stats: ProjectionStats {
+            candidates: previous.points.len() as u32,
+            ..ProjectionStats::default()
+        },
+    };
+    for prev in &previous.points {
+        let Some(p) = positions.get(prev.map_index as usize) else {
+            return Err(DetectError::MapIndexOutOfRange {
+                projected_index: out.points.len(),
+                map_index: prev.map_index,
+                map_len: positions.len(),
+            });
+        };
+        let pw = Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2]));
+        let pc = r * pw + t;
+        if !(pc.z >= cfg.near_m && pc.z <= cfg.far_m) {
+            out.stats.depth_rejected += 1;
+            continue;
+        }
+        let Some((px, jac)) = camera.project_with_jacobian(&pc) else {
+            out.stats.outside_image += 1;
+            continue;
+        };
+        if !(px.x >= -m && px.x <= w + m && px.y >= -m && px.y <= h + m) {
+            out.stats.outside_image += 1;
+            continue;
+        }
+        let radius_px = cfg
+            .radius
+            .radius_px(|| pixel_covariance_blocks(&pc, &jac, &s_tt, &s_tw, &s_ww, kp_var));
+        out.points.push(ProjectedPoint {
+            map_index: prev.map_index,
+            pixel_px: [px.x as f32, px.y as f32],
+            depth_m: pc.z as f32,
+            radius_px,
+        });
+    }
+    out.stats.projected = out.points.len() as u32;
+    Ok(out)
+}
+
 /// Pixel of a world point under `cam_from_world`, if it projects (a convenience for tests and
 /// tools).
 pub fn project_point(

@@ -1,0 +1,147 @@
+#!/usr/bin/env python3
+"""Directed search (mapdelta-detect) vs OpenCV FLANN on identical inputs, side by side.
+
+Usage: scripts/bench_detect.py [--out DIR] [--reps N] [--skip-rust]
+
+1. Runs the Rust bench binary (`cargo bench -p mapdelta-detect --bench detect_bench`), which
+   builds the scenarios, times the per-frame chain single-threaded and writes, per scenario,
+   the map descriptors, frame descriptors, ground truth and the directed-search matches.
+2. On the same descriptors, runs cv2.FlannBasedMatcher with COLMAP 3.8's settings (KD-tree,
+   4 trees, 128 checks, k = 2) over ALL map descriptors, single-threaded, with the same ratio
+   test (0.8) and absolute limit (squared distance <= 358^2) as the directed search.
+3. Prints a table: time and precision/recall of matches for both.
+
+Precision = correct / (matches of features that have a true map point or are "new");
+a match of a new feature (truth -1) counts as wrong. Features with unknown truth (chimney:
+keypoints COLMAP never triangulated) are left out of both numbers.
+"""
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+
+RATIO = 0.8
+MAX_DISTANCE_SQ = 358 * 358
+
+
+def run_rust(out, reps):
+    env = dict(os.environ)
+    env.setdefault("CARGO_TARGET_DIR", "/work/targets/detect")
+    cmd = ["cargo", "bench", "-p", "mapdelta-detect", "--bench", "detect_bench", "--", out, str(reps)]
+    print("+", " ".join(cmd), file=sys.stderr)
+    subprocess.run(cmd, check=True, env=env, cwd=os.path.join(os.path.dirname(__file__), ".."))
+
+
+def load(out, name):
+    m = np.fromfile(os.path.join(out, f"{name}_map.u8"), dtype=np.uint8).reshape(-1, 128)
+    f = np.fromfile(os.path.join(out, f"{name}_feat.u8"), dtype=np.uint8).reshape(-1, 128)
+    t = np.fromfile(os.path.join(out, f"{name}_truth.i32"), dtype="<i4")
+    d = np.fromfile(os.path.join(out, f"{name}_directed.i32"), dtype="<i4")
+    d1 = np.fromfile(os.path.join(out, f"{name}_directed_first.i32"), dtype="<i4")
+    return m, f, t, d, d1
+
+
+def flann(map_desc, feat_desc, reps):
+    """Returns (build_ms, query_ms, matched map index per feature or -1)."""
+    cv2.setNumThreads(1)
+    md = map_desc.astype(np.float32)
+    fd = feat_desc.astype(np.float32)
+    build, query = [], []
+    result = None
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=128))
+        matcher.add([md])
+        matcher.train()
+        t1 = time.perf_counter()
+        knn = matcher.knnMatch(fd, k=2)
+        t2 = time.perf_counter()
+        build.append((t1 - t0) * 1e3)
+        query.append((t2 - t1) * 1e3)
+        out = np.full(len(fd), -1, dtype=np.int64)
+        for i, ms in enumerate(knn):
+            if not ms:
+                continue
+            best = ms[0]
+            d1 = best.distance ** 2
+            if d1 > MAX_DISTANCE_SQ:
+                continue
+            if len(ms) > 1 and not (d1 < RATIO * RATIO * ms[1].distance ** 2):
+                continue
+            out[i] = best.trainIdx
+        # A map point matches at most one feature (same rule as the directed search).
+        owner = {}
+        for i in np.flatnonzero(out >= 0):
+            j = out[i]
+            d = float(np.sum((md[j] - fd[i]) ** 2))
+            if j not in owner or d < owner[j][0]:
+                owner[j] = (d, i)
+        final = np.full(len(fd), -1, dtype=np.int64)
+        for j, (_, i) in owner.items():
+            final[i] = j
+        result = final
+    return float(np.median(build)), float(np.median(query)), result
+
+
+def score(matched, truth, known):
+    """precision, recall over features with known truth."""
+    m = (matched >= 0) & known
+    correct = int(np.sum(m & (matched == truth)))
+    n_match = int(np.sum(m))
+    n_true = int(np.sum(known & (truth >= 0)))
+    prec = correct / n_match if n_match else float("nan")
+    rec = correct / n_true if n_true else float("nan")
+    return prec, rec, n_match, correct
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", default="/tmp/bench_detect")
+    ap.add_argument("--reps", type=int, default=21)
+    ap.add_argument("--flann-reps", type=int, default=3)
+    ap.add_argument("--skip-rust", action="store_true")
+    a = ap.parse_args()
+    if not a.skip_rust:
+        run_rust(a.out, a.reps)
+    res = json.load(open(os.path.join(a.out, "results.json")))
+    print(f"kernels (ns per 128-byte squared L2): {json.dumps(res['kernel'])}")
+    rows = []
+    for s in res["scenarios"]:
+        name = s["name"]
+        m, f, t, d, d1 = load(a.out, name)
+        # chimney: untriangulated keypoints have unknown truth; synthetic: all known.
+        known = np.ones(len(t), bool) if name.startswith("synthetic") else (t >= 0)
+        fb, fq, fm = flann(m, f, a.flann_reps)
+        us = s["median_us"]
+        p_d, r_d, n_d, c_d = score(d, t, known)
+        p_d1, r_d1, n_d1, c_d1 = score(d1, t, known)
+        p_f, r_f, n_f, c_f = score(fm, t, known)
+        rows.append((name, s, us, fb, fq, (p_d1, r_d1, n_d1), (p_d, r_d, n_d), (p_f, r_f, n_f)))
+        print(f"\n== {name}: {s['map_points']} map points, {s['features']} features, "
+              f"{s['projected']} projected, mean radius {s['mean_radius_px_first']:.1f} px")
+        print(f"  directed first pass: match {us['matching_first_only'] / 1e3:.2f} ms "
+              f"(projection {us['projection'] / 1e3:.2f} ms); precision {p_d1:.4f} recall {r_d1:.4f} ({n_d1} matches)")
+        print(f"  directed full chain: total {us['total'] / 1e3:.2f} ms = projection {us['projection'] / 1e3:.2f} "
+              f"+ match {us['matching'] / 1e3:.2f} + refine {us['refinement'] / 1e3:.2f} + second pass "
+              f"{us['second_pass'] / 1e3:.2f} + regions {us['regions'] / 1e3:.2f}; precision {p_d:.4f} recall {r_d:.4f} ({n_d} matches)")
+        print(f"  FLANN (4 trees, 128 checks, k=2, 1 thread): build {fb:.2f} ms + query {fq:.2f} ms; "
+              f"precision {p_f:.4f} recall {r_f:.4f} ({n_f} matches)")
+        print(f"  speed-up first pass (projection + match) vs FLANN query only: "
+              f"{fq / ((us['projection'] + us['matching_first_only']) / 1e3):.1f}x; pose error "
+              f"{s['pose_error_reported']} -> {s['pose_error_final']} ({s['refine_outcome']})")
+    print("\n| scenario | directed: proj + match (ms) | directed prec / rec | chain total (ms) | chain prec / rec | FLANN query (ms) | FLANN build (ms) | FLANN prec / rec |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, s, us, fb, fq, first, chain, fl in rows:
+        print(f"| {name} | {us['projection'] / 1e3:.2f} + {us['matching_first_only'] / 1e3:.2f} | "
+              f"{first[0]:.3f} / {first[1]:.3f} | {us['total'] / 1e3:.2f} | {chain[0]:.3f} / {chain[1]:.3f} | "
+              f"{fq:.1f} | {fb:.1f} | {fl[0]:.3f} / {fl[1]:.3f} |")
+
+
+if __name__ == "__main__":
+    main()
