@@ -169,7 +169,7 @@ impl OffsetWindow {
         let outlier = self.samples.len() >= 3
             && self
                 .median()
-                .is_some_and(|m| (sample.saturating_sub(m)).abs() > outlier_threshold_us);
+                .is_some_and(|m| sample.abs_diff(m) > outlier_threshold_us.unsigned_abs());
         self.samples.push_back(sample);
         while self.samples.len() > window {
             self.samples.pop_front();

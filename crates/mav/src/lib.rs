@@ -15,6 +15,7 @@ pub mod ingest;
 pub mod live;
 pub mod message;
 pub mod rig;
+pub mod source;
 pub mod tlog;
 
 pub use buffer::{PoseBuffer, PoseBufferConfig, PoseReject, VehiclePose};
