@@ -101,7 +101,10 @@ mod tests {
         .expect("open timed out")
         .expect("open");
         let mut n = 0;
-        while let Some(m) = src.next().await {
+        while let Some(m) = tokio::time::timeout(std::time::Duration::from_secs(10), src.next())
+            .await
+            .expect("next timed out")
+        {
             m.expect("message");
             n += 1;
         }
@@ -118,12 +121,16 @@ mod tests {
         .expect("open timed out");
         let msg = bad.map(|_| ()).expect_err("bad url").to_string();
         assert!(msg.contains("carrier-pigeon:1"), "{msg}");
-        let missing = MessageSource::open(
-            "/nonexistent/x.tlog",
-            TlogReaderConfig::default(),
-            LinkConfig::default(),
+        let missing = tokio::time::timeout(
+            std::time::Duration::from_secs(10),
+            MessageSource::open(
+                "/nonexistent/x.tlog",
+                TlogReaderConfig::default(),
+                LinkConfig::default(),
+            ),
         )
         .await
+        .expect("open timed out")
         .map(|_| ())
         .expect_err("missing file")
         .to_string();
