@@ -773,3 +773,42 @@ mod tests {
         assert!(parse_frames_csv("a,b\n", p).is_err());
     }
 }
+
+#[cfg(test)]
+mod config_tests {
+    use super::*;
+
+    #[test]
+    fn config_from_toml_with_defaults_and_validation() {
+        let cfg: IngestConfig = toml::from_str(
+            r#"
+            position_source = "gps_raw_int"
+            [filter]
+            system_id = 2
+            [pose_buffer]
+            max_gap_us = 100000
+            geoid_separation_m = -26.5
+            [pose_buffer.fix]
+            required = "rtk_fixed"
+            allow_rtk_float = true
+            [clock]
+            window = 9
+            "#,
+        )
+        .expect("toml");
+        assert_eq!(cfg.filter.system_id, Some(2));
+        assert_eq!(cfg.filter.component_id, None);
+        assert_eq!(cfg.pose_buffer.max_gap_us, 100_000);
+        assert_eq!(cfg.pose_buffer.max_extrapolation_us, 50_000, "default kept");
+        assert!(cfg.pose_buffer.fix.allow_rtk_float);
+        assert_eq!(cfg.clock.window, 9);
+        assert_eq!(cfg.validate(), Ok(()));
+        let bad: IngestConfig = toml::from_str("[pose_buffer]\ncapacity = 1\n").expect("toml");
+        assert_eq!(
+            bad.validate().map_err(|e| e.to_string()),
+            Err("pose_buffer.capacity: must be at least 2, got 1".into())
+        );
+        let unknown = toml::from_str::<IngestConfig>("[pose_buffer]\nmax_gap_ms = 1\n");
+        assert!(unknown.is_err());
+    }
+}

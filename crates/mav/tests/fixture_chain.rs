@@ -139,3 +139,39 @@ fn lighting_flight_pairs_every_frame_with_the_reported_pose() {
 fn nochange_flight_pairs_every_frame_with_the_reported_pose() {
     check_flight("nochange", 1402);
 }
+
+#[test]
+fn gps_raw_int_as_position_source_uses_alt_ellipsoid() {
+    use mapdelta_mav::ingest::{IngestConfig, PositionSource, TelemetryState};
+    use mapdelta_mav::tlog::{TlogReader, TlogReaderConfig};
+    let dir = flight_dir("change");
+    let cfg = IngestConfig {
+        position_source: PositionSource::GpsRawInt,
+        ..IngestConfig::default()
+    };
+    let mut state = TelemetryState::new(cfg, origin());
+    let reader =
+        TlogReader::open(&dir.join("flight.tlog"), TlogReaderConfig::default()).expect("open");
+    for m in reader {
+        state.handle(&m.expect("read"));
+    }
+    let rig = fixture_rig();
+    let gt = ground_truth("change");
+    let rows = read_frames_csv(&dir.join("frames.csv")).expect("frames.csv");
+    let mut max_err = 0f64;
+    for (row, truth) in rows.iter().zip(gt["frames"].as_array().expect("frames")) {
+        let p = state
+            .pair_frame(row.seq, row.time_usec, &rig)
+            .expect("paired");
+        assert_eq!(p.altitude_source, AltitudeSource::GnssEllipsoid);
+        let err =
+            (p.camera.center_enu_m - vec3(&truth["pose_reported"]["camera_center_enu"])).norm();
+        max_err = max_err.max(err);
+    }
+    // 10 Hz receiver positions, linearly interpolated (measured max 5.1 mm).
+    eprintln!(
+        "GPS_RAW_INT positions: max camera centre error {:.2} mm",
+        max_err * 1e3
+    );
+    assert!(max_err < 0.012, "{max_err}");
+}
