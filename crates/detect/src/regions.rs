@@ -3,8 +3,9 @@
 //! (`docs/change-score.md` explains the score).
 //!
 //! Per cluster:
-//! - `bbox_px`: the tight box around the cluster's keypoints, padded by
-//!   [`RegionConfig::bbox_padding_px`] and clipped to the image;
+//! - `bbox_px`: the tight box around the cluster's core keypoints (or all members, see
+//!   [`RegionConfig::bbox_from_core_points`]), padded by [`RegionConfig::bbox_padding_px`] and
+//!   clipped to the image;
 //! - `feature_count`, `density` (features per pixel² of the unpadded box);
 //! - the score: the posterior probability (equal priors) that the cluster is a new object
 //!   rather than a matching failure or chance clutter, from two likelihood ratios computed over
@@ -19,6 +20,9 @@
 //!
 //!   `score = 1 / (1 + exp(-(llr_occlusion + llr_match)))`. A region is reported when it has at
 //!   least [`RegionConfig::min_features`] features and `score >= min_score`.
+//! - [`change_regions`] keeps the accepted regions and merges those whose boxes come within
+//!   [`RegionConfig::merge_gap_px`] of each other ([`merge_regions`]): DBSCAN splits a large,
+//!   near object whose feature density dips below the core threshold.
 //! - [`crop_region`] cuts a region (plus padding) out of the frame for the classifier.
 
 use image::RgbImage;
@@ -30,9 +34,9 @@ use crate::matching::{MatchResult, UnmatchedReason};
 use crate::projection::ProjectedPoint;
 
 /// Default DBSCAN radius, pixels.
-pub const DEFAULT_EPS_PX: f64 = 20.0;
+pub const DEFAULT_EPS_PX: f64 = 18.0;
 /// Default DBSCAN minimum neighbourhood (the point included).
-pub const DEFAULT_MIN_POINTS: usize = 5;
+pub const DEFAULT_MIN_POINTS: usize = 10;
 /// Default minimum number of features of a reported region.
 pub const DEFAULT_MIN_FEATURES: usize = 15;
 /// Default minimum score of a reported region.
@@ -62,6 +66,13 @@ pub struct RegionConfig {
     pub min_score: f32,
     /// Padding added on each side of the reported box, pixels (>= 0).
     pub bbox_padding_px: f32,
+    /// Box around the cluster's core points only (border points, which DBSCAN attaches from up
+    /// to `eps_px` away, often are clutter next to the object); false: around all members.
+    pub bbox_from_core_points: bool,
+    /// Accepted regions whose boxes come closer than this are merged into one (DBSCAN splits a
+    /// large object whose feature density dips below the core threshold), pixels; negative
+    /// disables merging.
+    pub merge_gap_px: f32,
     /// Share of the box cut from each side for the occlusion test, in [0, 0.5).
     pub inner_inset: f32,
     /// Relative depth tolerance of the occlusion test, in [0, 1).
@@ -80,6 +91,8 @@ impl Default for RegionConfig {
             min_features: DEFAULT_MIN_FEATURES,
             min_score: DEFAULT_MIN_SCORE,
             bbox_padding_px: 0.0,
+            bbox_from_core_points: true,
+            merge_gap_px: DEFAULT_EPS_PX as f32,
             inner_inset: DEFAULT_INNER_INSET,
             depth_tolerance: DEFAULT_DEPTH_TOLERANCE,
             occluder_seen_rate: DEFAULT_OCCLUDER_SEEN_RATE,
@@ -258,24 +271,27 @@ pub fn candidate_regions(
         .copied()
         .zip(result.unmatched_reasons.iter().copied())
         .collect();
-    let frame_match_rate = rate(
-        matched_feature.iter().filter(|&&m| m).count(),
-        kps.len(),
-    );
-    let frame_seen_rate = rate(
-        seen_point.iter().filter(|&&s| s).count(),
-        projected.len(),
-    );
+    let frame_match_rate = rate(matched_feature.iter().filter(|&&m| m).count(), kps.len());
+    let frame_seen_rate = rate(seen_point.iter().filter(|&&s| s).count(), projected.len());
 
     let (width, height) = (camera_size_px.0 as f32, camera_size_px.1 as f32);
     let mut regions = Vec::with_capacity(clustering.num_clusters);
-    for (label, members) in clustering.members().into_iter().enumerate() {
+    let all_members = clustering.members();
+    for (label, members) in all_members.iter().enumerate() {
         let mut indices: Vec<u32> = members
             .iter()
             .filter_map(|&m| feature_ids.get(m as usize).copied())
             .collect();
         indices.sort_unstable();
-        let Some(tight) = bbox_of(indices.iter().filter_map(|&f| kps.get(f as usize))) else {
+        let box_members = members.iter().filter(|&&m| {
+            !cfg.bbox_from_core_points
+                || clustering.is_core.get(m as usize).copied().unwrap_or(false)
+        });
+        let Some(tight) = bbox_of(
+            box_members
+                .filter_map(|&m| feature_ids.get(m as usize))
+                .filter_map(|&f| kps.get(f as usize)),
+        ) else {
             continue;
         };
         let area = ((tight[2] - tight[0]) * (tight[3] - tight[1])).max(1.0);
@@ -340,9 +356,14 @@ pub fn candidate_regions(
 
         let explained = indices
             .iter()
-            .filter(|f| reason_of.get(f).is_some_and(|r| {
-                matches!(r, UnmatchedReason::Ambiguous | UnmatchedReason::LostConflict)
-            }))
+            .filter(|f| {
+                reason_of.get(f).is_some_and(|r| {
+                    matches!(
+                        r,
+                        UnmatchedReason::Ambiguous | UnmatchedReason::LostConflict
+                    )
+                })
+            })
             .count();
         let explained_share = rate(explained, indices.len());
 
@@ -388,7 +409,68 @@ pub fn change_regions(
 ) -> Result<Vec<ChangeRegion>, DetectError> {
     let mut regions = candidate_regions(features, projected, result, camera_size_px, cfg)?;
     regions.retain(|r| r.accepted);
-    Ok(regions)
+    Ok(merge_regions(regions, cfg.merge_gap_px))
+}
+
+/// Merges regions whose boxes are closer than `gap_px` (transitively): the union box, the union
+/// of the features, the highest score and the score components of the largest part. Keeps the
+/// order of the first part of each group. `gap_px < 0` returns the regions unchanged.
+pub fn merge_regions(regions: Vec<ChangeRegion>, gap_px: f32) -> Vec<ChangeRegion> {
+    if gap_px.is_nan() || gap_px < 0.0 || regions.len() < 2 {
+        return regions;
+    }
+    let n = regions.len();
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn find(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    for i in 0..n {
+        for j in (i + 1)..n {
+            let (a, b) = (&regions[i].bbox_px, &regions[j].bbox_px);
+            let dx = (a[0].max(b[0]) - a[2].min(b[2])).max(0.0);
+            let dy = (a[1].max(b[1]) - a[3].min(b[3])).max(0.0);
+            if dx <= gap_px && dy <= gap_px {
+                let (ri, rj) = (find(&mut parent, i), find(&mut parent, j));
+                if ri != rj {
+                    parent[rj.max(ri)] = ri.min(rj);
+                }
+            }
+        }
+    }
+    let mut out: Vec<ChangeRegion> = Vec::new();
+    let mut slot_of_root = vec![usize::MAX; n];
+    for (i, r) in regions.into_iter().enumerate() {
+        let root = find(&mut parent, i);
+        if slot_of_root[root] == usize::MAX {
+            slot_of_root[root] = out.len();
+            out.push(r);
+            continue;
+        }
+        let Some(m) = out.get_mut(slot_of_root[root]) else {
+            continue;
+        };
+        m.bbox_px = [
+            m.bbox_px[0].min(r.bbox_px[0]),
+            m.bbox_px[1].min(r.bbox_px[1]),
+            m.bbox_px[2].max(r.bbox_px[2]),
+            m.bbox_px[3].max(r.bbox_px[3]),
+        ];
+        if r.feature_count > m.feature_count {
+            m.components = r.components;
+            m.cluster_label = r.cluster_label;
+        }
+        m.score = m.score.max(r.score);
+        m.feature_indices.extend_from_slice(&r.feature_indices);
+        m.feature_indices.sort_unstable();
+        m.feature_count = m.feature_indices.len();
+        let b = &m.bbox_px;
+        m.density = m.feature_count as f32 / ((b[2] - b[0]) * (b[3] - b[1])).max(1.0);
+    }
+    out
 }
 
 /// Crop of `image` around `bbox_px` (`[x_min, y_min, x_max, y_max]`, pixels, max exclusive)
@@ -425,7 +507,12 @@ fn rate(count: usize, total: usize) -> f32 {
 }
 
 fn bbox_of<'a>(kps: impl Iterator<Item = &'a crate::features::Keypoint>) -> Option<[f32; 4]> {
-    let mut b = [f32::INFINITY, f32::INFINITY, f32::NEG_INFINITY, f32::NEG_INFINITY];
+    let mut b = [
+        f32::INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NEG_INFINITY,
+    ];
     let mut any = false;
     for kp in kps {
         any = true;
@@ -517,7 +604,7 @@ mod tests {
                 // Every 7th point elsewhere (isolated, away from the region) is unmatched: the
                 // frame's failure rate.
                 let near = (180.0..=320.0).contains(&x) && (180.0..=320.0).contains(&y);
-                let unmatched = inside || (idx % 7 == 0 && !near);
+                let unmatched = inside || (idx.is_multiple_of(7) && !near);
                 if inside && occluder {
                     // New object: feature at an offset position, the map point is hidden.
                     features.keypoints.push(kp(x + 3.0, y + 3.0));
@@ -642,6 +729,35 @@ mod tests {
                 Err(DetectError::InvalidConfig { .. })
             ));
         }
+    }
+
+    #[test]
+    fn touching_regions_merge() {
+        let region = |b: [f32; 4], f: Vec<u32>, score: f32| ChangeRegion {
+            bbox_px: b,
+            feature_count: f.len(),
+            density: 0.0,
+            score,
+            feature_indices: f,
+            cluster_label: 0,
+            accepted: true,
+            components: ScoreComponents::default(),
+        };
+        let parts = vec![
+            region([0.0, 0.0, 10.0, 10.0], vec![1, 5], 0.995),
+            region([300.0, 0.0, 310.0, 10.0], vec![2], 0.999),
+            region([15.0, 0.0, 30.0, 12.0], vec![0, 3, 4], 0.9999),
+        ];
+        let merged = merge_regions(parts.clone(), 5.0);
+        assert_eq!(merged.len(), 2);
+        assert_eq!(merged[0].bbox_px, [0.0, 0.0, 30.0, 12.0]);
+        assert_eq!(merged[0].feature_indices, vec![0, 1, 3, 4, 5]);
+        assert_eq!(merged[0].feature_count, 5);
+        assert_eq!(merged[0].score, 0.9999);
+        assert_eq!(merged[1].bbox_px, [300.0, 0.0, 310.0, 10.0]);
+        // A 5 px gap is not bridged by a 4 px merge distance; negative disables merging.
+        assert_eq!(merge_regions(parts.clone(), 4.0).len(), 3);
+        assert_eq!(merge_regions(parts, -1.0).len(), 3);
     }
 
     #[test]
