@@ -28,8 +28,10 @@ use mapdelta_colmap::{read_model, Database, Reconstruction};
 use mapdelta_detect::distance::{best_two_with, distance_sq_with, Kernel};
 use mapdelta_detect::frame::{detect_frame, FrameConfig};
 use mapdelta_detect::matching::{directed_match, MatchConfig};
-use mapdelta_detect::projection::{project_map_with_covariance, PoseCovariance, PoseUncertainty};
-use mapdelta_detect::refine::{perturb_left, CamFromWorld};
+use mapdelta_detect::projection::{
+    project_map_with_covariance, reproject, PoseCovariance, PoseUncertainty, ProjectionConfig,
+};
+use mapdelta_detect::refine::{perturb_left, refine_pose, CamFromWorld, Correspondence};
 use mapdelta_detect::regions::change_regions;
 use mapdelta_detect::{Descriptor, FrameFeatures, Keypoint};
 use mapdelta_geom::camera::{Camera, CameraModel};
@@ -420,6 +422,94 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
             &cfg,
         )?)
     })?;
+    // The chain's stages one by one (same code path as detect_frame), thread-CPU time.
+    let stride = s
+        .features
+        .len()
+        .div_ceil(cfg.first_pass_max_features.max(1));
+    let sub_idx: Vec<usize> = (0..s.features.len()).step_by(stride.max(1)).collect();
+    let sub = FrameFeatures {
+        keypoints: sub_idx.iter().map(|&i| s.features.keypoints[i]).collect(),
+        descriptors: sub_idx.iter().map(|&i| s.features.descriptors[i]).collect(),
+    };
+    let (sub_matches, sub_wall, sub_cpu) = timed(reps, || {
+        Ok(directed_match(
+            &proj.points,
+            s.map.descriptors(),
+            &sub,
+            &cfg.matching,
+        )?)
+    })?;
+    let corr: Vec<Correspondence> = sub_matches
+        .matches
+        .iter()
+        .map(|m| {
+            let p = s.map.positions_enu_m()[m.map_index as usize];
+            let k = sub.keypoints[m.feature_index as usize];
+            Correspondence {
+                point_in_world: Vector3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])),
+                pixel_px: Vector2::new(f64::from(k.x_px), f64::from(k.y_px)),
+            }
+        })
+        .collect();
+    let (refined, refine_wall, refine_cpu) = timed(reps, || {
+        Ok(refine_pose(&s.camera, &s.reported, &corr, &cfg.refine)?)
+    })?;
+    let rcov = refined.covariance.ok_or("no covariance")?;
+    let scaled = PoseCovariance {
+        cov: rcov.cov * cfg.second_pass_covariance_scale,
+    };
+    let second_cfg = ProjectionConfig {
+        radius: cfg.second_pass_radius,
+        ..cfg.projection.clone()
+    };
+    let (proj2, reproj_wall, reproj_cpu) = timed(reps, || {
+        Ok(reproject(
+            &proj,
+            &s.map,
+            &s.camera,
+            &refined.pose,
+            &scaled,
+            &second_cfg,
+        )?)
+    })?;
+    if std::env::var_os("DETECT_BENCH_PROFILE_SECOND").is_some() {
+        // Profiling aid: spin on the second matching pass only.
+        for _ in 0..300 {
+            std::hint::black_box(directed_match(
+                &proj2.points,
+                s.map.descriptors(),
+                &s.features,
+                &cfg.matching,
+            )?);
+        }
+        return Err("profiling run".into());
+    }
+    let (second, match2_wall, match2_cpu) = timed(reps, || {
+        Ok(directed_match(
+            &proj2.points,
+            s.map.descriptors(),
+            &s.features,
+            &cfg.matching,
+        )?)
+    })?;
+    let (_, regions2_wall, regions2_cpu) = timed(reps, || {
+        Ok(change_regions(
+            &s.features,
+            &proj2.points,
+            &second,
+            (s.camera.width_px(), s.camera.height_px()),
+            &cfg.regions,
+        )?)
+    })?;
+    let stages = serde_json::json!({
+        "projection": {"wall": proj_wall, "cpu": proj_cpu},
+        "first_match_subset": {"wall": sub_wall, "cpu": sub_cpu, "features": sub.len(), "distances": sub_matches.stats.distances_computed},
+        "refinement": {"wall": refine_wall, "cpu": refine_cpu},
+        "reprojection": {"wall": reproj_wall, "cpu": reproj_cpu},
+        "second_match": {"wall": match2_wall, "cpu": match2_cpu, "distances": second.stats.distances_computed},
+        "regions": {"wall": regions2_wall, "cpu": regions2_cpu},
+    });
     let mut directed = vec![-1i32; s.features.len()];
     for m in &det.matches.matches {
         if let Some(d) = directed.get_mut(m.feature_index as usize) {
@@ -476,6 +566,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         "pose_error_reported": [dc0, da0],
         "pose_error_final": [dc1, da1],
         "regions": det.regions.len(),
+        "chain_stages_us": stages,
         "stage_us": {
             "projection": {"wall": proj_wall, "cpu": proj_cpu},
             "matching": {"wall": match_wall, "cpu": match_cpu},

@@ -9,8 +9,9 @@
 //!    compute squared L2 descriptor distances and keep the best two.
 //! 3. Accept the best when `d1² <= max_distance_sq` and Lowe's ratio test passes in squared
 //!    distances: `d1² < ratio² · d2²` (i.e. `d1 / d2 < ratio`). With a single candidate there
-//!    is no second distance, so only the absolute limit applies (documented choice: the search
-//!    circle already did the job a second candidate would do).
+//!    is no second distance, so only an absolute limit can apply, and a stricter one
+//!    (`max_distance_sq_single`): the search circle already excluded every other map point,
+//!    but a new object's feature that happens to fall in one circle must not match it.
 //! 4. A map point matches at most one feature: among features whose best is the same point,
 //!    the smallest distance wins (ties: the lower feature index); the others are unmatched
 //!    with reason [`UnmatchedReason::LostConflict`].
@@ -28,6 +29,9 @@ pub struct MatchConfig {
     pub ratio: f32,
     /// Absolute limit on the best squared descriptor distance (u8 units squared).
     pub max_distance_sq: u32,
+    /// Stricter absolute limit applied when a feature has a single candidate (no ratio test
+    /// is possible, so the distance alone must make the match unambiguous).
+    pub max_distance_sq_single: u32,
     /// Grid cell size in pixels (> 0). Performance only: results do not depend on it.
     pub cell_size_px: f32,
     /// Search radii above this are clamped to it (guards the grid against absurd radii).
@@ -39,6 +43,10 @@ pub const DEFAULT_RATIO: f32 = 0.8;
 /// Default absolute limit on the squared descriptor distance: 0.7 of COLMAP's descriptor norm
 /// (512 after its uint8 scaling), COLMAP's own `max_distance = 0.7` for SIFT matching.
 pub const DEFAULT_MAX_DISTANCE_SQ: u32 = 358 * 358;
+/// Default limit for single-candidate matches: 250² (on the chimney fixture, 95 % of true
+/// leave-one-out matches are closer than 210-250, and only 1 % of unrelated descriptor pairs
+/// are; `docs/detect.md`).
+pub const DEFAULT_MAX_DISTANCE_SQ_SINGLE: u32 = 250 * 250;
 /// Default grid cell size.
 pub const DEFAULT_CELL_SIZE_PX: f32 = 16.0;
 /// Default radius clamp.
@@ -49,6 +57,7 @@ impl Default for MatchConfig {
         MatchConfig {
             ratio: DEFAULT_RATIO,
             max_distance_sq: DEFAULT_MAX_DISTANCE_SQ,
+            max_distance_sq_single: DEFAULT_MAX_DISTANCE_SQ_SINGLE,
             cell_size_px: DEFAULT_CELL_SIZE_PX,
             max_radius_px: DEFAULT_MAX_RADIUS_PX,
         }
@@ -162,12 +171,27 @@ struct Grid {
     starts: Vec<u32>,
     /// Largest radius in each cell (`-1` for an empty cell).
     cell_max_radius: Vec<f32>,
-    /// Per local index: centre x, centre y, radius², projected index, map index.
+    /// Per local index: centre x, centre y, radius², projected index.
     xs: Vec<f32>,
     ys: Vec<f32>,
     r2: Vec<f32>,
     pidx: Vec<u32>,
-    midx: Vec<u32>,
+    /// Per local index: the point's descriptor, copied so a neighbourhood's descriptors are
+    /// contiguous in memory (copying reads the map sequentially; without it every candidate
+    /// was a cache miss into the Morton-ordered map).
+    desc: Vec<Descriptor>,
+}
+
+/// `floor` without a libm call (x86-64's baseline has no SSE4.1 `roundss`); exact for
+/// |v| < 2^31, and callers only compare the result against the grid's bounds beyond that.
+#[inline]
+fn floor_f32(v: f32) -> f32 {
+    let t = v as i32 as f32;
+    if t > v {
+        t - 1.0
+    } else {
+        t
+    }
 }
 
 /// Upper bound on grid cells (the cell size grows if the points spread over a larger area).
@@ -197,7 +221,12 @@ fn counting_sort(keys: &[(u32, usize)], n_keys: usize) -> Vec<u32> {
 }
 
 impl Grid {
-    fn build(projected: &[ProjectedPoint], radii: &[f32], cell_size_px: f32) -> Grid {
+    fn build(
+        projected: &[ProjectedPoint],
+        radii: &[f32],
+        map_descriptors: &[Descriptor],
+        cell_size_px: f32,
+    ) -> Grid {
         let mut x_min = f32::INFINITY;
         let mut y_min = f32::INFINITY;
         let mut x_max = f32::NEG_INFINITY;
@@ -227,7 +256,7 @@ impl Grid {
             ys: Vec::new(),
             r2: Vec::new(),
             pidx: Vec::new(),
-            midx: Vec::new(),
+            desc: Vec::new(),
         };
         if x_min > x_max || y_min > y_max {
             return grid;
@@ -255,7 +284,6 @@ impl Grid {
         grid.ys.reserve_exact(n);
         grid.r2.reserve_exact(n);
         grid.pidx.reserve_exact(n);
-        grid.midx.reserve_exact(n);
         let mut counts = vec![0u32; n_cells + 1];
         grid.cell_max_radius = vec![-1.0; n_cells];
         for &pi in &order {
@@ -271,19 +299,35 @@ impl Grid {
             grid.ys.push(p.pixel_px[1]);
             grid.r2.push(r * r);
             grid.pidx.push(pi);
-            grid.midx.push(p.map_index);
         }
         for i in 1..counts.len() {
             counts[i] += counts[i - 1];
         }
         grid.starts = counts;
+        // Gather descriptors: read in projected order (ascending map index within each frustum
+        // range, i.e. sequential), write to the local slot.
+        let mut local_of = vec![u32::MAX; projected.len()];
+        for (l, &pi) in grid.pidx.iter().enumerate() {
+            if let Some(slot) = local_of.get_mut(pi as usize) {
+                *slot = l as u32;
+            }
+        }
+        grid.desc = vec![[0u8; 128]; grid.pidx.len()];
+        for (p, &l) in projected.iter().zip(&local_of) {
+            if let (Some(dst), Some(src)) = (
+                grid.desc.get_mut(l as usize),
+                map_descriptors.get(p.map_index as usize),
+            ) {
+                *dst = *src;
+            }
+        }
         grid
     }
 
     /// Cell of a point centre (clamped into the grid; centres are inside by construction).
     fn cell_of(&self, x: f32, y: f32) -> usize {
-        let cx = (((x - self.x0) * self.inv_cell).floor().max(0.0) as usize).min(self.cols - 1);
-        let cy = (((y - self.y0) * self.inv_cell).floor().max(0.0) as usize).min(self.rows - 1);
+        let cx = (floor_f32((x - self.x0) * self.inv_cell).max(0.0) as usize).min(self.cols - 1);
+        let cy = (floor_f32((y - self.y0) * self.inv_cell).max(0.0) as usize).min(self.rows - 1);
         cy * self.cols + cx
     }
 
@@ -302,10 +346,10 @@ impl Grid {
             return;
         }
         let r = self.max_radius;
-        let lo_x = ((x - r - self.x0) * self.inv_cell).floor();
-        let hi_x = ((x + r - self.x0) * self.inv_cell).floor();
-        let lo_y = ((y - r - self.y0) * self.inv_cell).floor();
-        let hi_y = ((y + r - self.y0) * self.inv_cell).floor();
+        let lo_x = floor_f32((x - r - self.x0) * self.inv_cell);
+        let hi_x = floor_f32((x + r - self.x0) * self.inv_cell);
+        let lo_y = floor_f32((y - r - self.y0) * self.inv_cell);
+        let hi_y = floor_f32((y + r - self.y0) * self.inv_cell);
         let (cols, rows) = (self.cols as f32, self.rows as f32);
         if hi_x < 0.0 || hi_y < 0.0 || lo_x >= cols || lo_y >= rows {
             return;
@@ -412,7 +456,7 @@ pub fn directed_match(
         .iter()
         .map(|p| effective_radius(p, cfg.max_radius_px))
         .collect();
-    let grid = Grid::build(projected, &radii, cfg.cell_size_px);
+    let grid = Grid::build(projected, &radii, map_descriptors, cfg.cell_size_px);
     let mut stats = MatchStats {
         points_bucketed: grid.xs.len() as u32,
         grid_cells: (grid.cols * grid.rows) as u32,
@@ -432,7 +476,7 @@ pub fn directed_match(
         .collect();
     let order = counting_sort(&keyed, grid.cols * grid.rows);
     let mut in_circle: Vec<u32> = Vec::new();
-    let mut map_idx: Vec<u32> = Vec::new();
+    let mut local_idx: Vec<u32> = Vec::new();
     for &fi in &order {
         let (Some(kp), Some(desc)) = (
             features.keypoints.get(fi as usize),
@@ -441,7 +485,7 @@ pub fn directed_match(
             continue;
         };
         in_circle.clear();
-        map_idx.clear();
+        local_idx.clear();
         let (x, y) = (kp.x_px, kp.y_px);
         grid.for_each_candidate_range(x, y, |a, b| {
             let (Some(xs), Some(ys), Some(r2)) =
@@ -455,20 +499,25 @@ pub fn directed_match(
                 if dx * dx + dy * dy <= rr {
                     let l = a + k;
                     in_circle.push(grid.pidx.get(l).copied().unwrap_or(u32::MAX));
-                    map_idx.push(grid.midx.get(l).copied().unwrap_or(u32::MAX));
+                    local_idx.push(l as u32);
                 }
             }
         });
         if in_circle.is_empty() {
             continue;
         }
-        let b2 = best_two(desc, map_descriptors, &map_idx);
+        let b2 = best_two(desc, &grid.desc, &local_idx);
         stats.distances_computed += u64::from(b2.candidates);
         let Some(pos) = b2.best else {
             continue;
         };
         let single = b2.candidates == 1;
-        let verdict = if b2.best_distance_sq > cfg.max_distance_sq {
+        let limit = if single {
+            cfg.max_distance_sq_single.min(cfg.max_distance_sq)
+        } else {
+            cfg.max_distance_sq
+        };
+        let verdict = if b2.best_distance_sq > limit {
             Err(UnmatchedReason::DistanceTooLarge)
         } else if !single
             && (f64::from(b2.best_distance_sq) >= ratio_sq * f64::from(b2.second_distance_sq))
@@ -581,6 +630,7 @@ mod tests {
     fn cfg() -> MatchConfig {
         MatchConfig {
             max_distance_sq: 1_000_000,
+            max_distance_sq_single: 1_000_000,
             ..MatchConfig::default()
         }
     }
@@ -630,9 +680,16 @@ mod tests {
         let f = features(&[(51.0, 51.0)], &[q]);
         let mut c = cfg();
         c.max_distance_sq = 200 * 200;
+        c.max_distance_sq_single = 200 * 200;
         let r = directed_match(&proj, &map, &f, &c).expect("valid");
         assert_eq!(r.matches.len(), 1);
         assert_eq!(r.stats.single_candidate_matches, 1);
+        // The stricter single-candidate limit applies...
+        c.max_distance_sq_single = 200 * 200 - 1;
+        let r = directed_match(&proj, &map, &f, &c).expect("valid");
+        assert_eq!(r.unmatched_reasons, vec![UnmatchedReason::DistanceTooLarge]);
+        // ...and so does the general one when it is the smaller.
+        c.max_distance_sq_single = 200 * 200;
         c.max_distance_sq = 200 * 200 - 1;
         let r = directed_match(&proj, &map, &f, &c).expect("valid");
         assert_eq!(r.unmatched_reasons, vec![UnmatchedReason::DistanceTooLarge]);

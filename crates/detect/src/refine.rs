@@ -10,9 +10,12 @@
 //! of the result is `σ² (JᵀJ)⁻¹` with σ² the residual variance.
 //!
 //! Guard: the refined pose replaces the prior only if it has at least as many inliers AND no
-//! larger inlier RMSE than the prior, at least `min_inliers` inliers, and moves the pose by no
-//! more than `max_translation_change_m` / `max_rotation_change_rad`. Otherwise the prior is kept
-//! and [`Refinement::outcome`] says why.
+//! larger reprojection error than the prior, at least `min_inliers` inliers, and moves the
+//! pose by no more than `max_translation_change_m` / `max_rotation_change_rad`. Otherwise the
+//! prior is kept and [`Refinement::outcome`] says why. The error compared is the truncated
+//! quadratic (MSAC) cost over all correspondences, `Σ min(e², τ²)`, not the RMSE over each
+//! pose's own inliers: those sets differ, and a prior that explains a single point by chance
+//! would otherwise "win" with a tiny RMSE (this happened on the fixture).
 
 use mapdelta_geom::pose::{Camera as CameraFrame, Pose, World};
 use nalgebra::{Matrix2x3, Matrix6, UnitQuaternion, Vector2, Vector3, Vector6};
@@ -145,7 +148,8 @@ impl RefineConfig {
 /// Why the refinement was or was not accepted.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum RefineOutcome {
-    /// The refined pose has at least as many inliers and no larger RMSE than the prior.
+    /// The refined pose has at least as many inliers and no larger truncated reprojection
+    /// cost than the prior.
     Accepted,
     /// Fewer matches than needed to even try.
     TooFewMatches {
@@ -167,10 +171,10 @@ pub enum RefineOutcome {
         prior_inliers: usize,
         /// Inliers of the refined pose.
         refined_inliers: usize,
-        /// RMSE of the prior over its inliers, pixels.
-        prior_rmse_px: f64,
-        /// RMSE of the refined pose over its inliers, pixels.
-        refined_rmse_px: f64,
+        /// Truncated quadratic cost of the prior over all correspondences, pixels².
+        prior_cost_px2: f64,
+        /// The same for the refined pose.
+        refined_cost_px2: f64,
     },
     /// The refined pose moved implausibly far from the prior.
     TooLargeChange {
@@ -202,6 +206,10 @@ pub struct Refinement {
     pub prior_inliers: usize,
     /// RMSE of the prior over its inliers, pixels (NaN if none).
     pub prior_rmse_px: f64,
+    /// Truncated quadratic cost `Σ min(e², τ²)` of the refined pose over all correspondences.
+    pub cost_px2: f64,
+    /// The same for the prior.
+    pub prior_cost_px2: f64,
     /// Covariance of the refined pose (`σ² (JᵀJ)⁻¹`), when it could be computed.
     pub covariance: Option<PoseCovariance>,
     /// RANSAC hypotheses evaluated (the prior included).
@@ -355,6 +363,8 @@ pub fn refine_pose<C: CameraProjection>(
         reprojection_rmse_px: f64::NAN,
         prior_inliers: prior_inl.len(),
         prior_rmse_px: prior_rmse,
+        cost_px2: prior_cost,
+        prior_cost_px2: prior_cost,
         covariance: None,
         hypotheses: 1,
     };
@@ -424,9 +434,10 @@ pub fn refine_pose<C: CameraProjection>(
             break;
         }
     }
-    let (inl, rmse, _) = score(camera, &pose, corr, thr_sq);
+    let (inl, rmse, ref_cost) = score(camera, &pose, corr, thr_sq);
     out.refined_pose = pose;
     out.reprojection_rmse_px = rmse;
+    out.cost_px2 = ref_cost;
     // Covariance sigma^2 (J^T J)^-1 over the final inliers.
     let (h, _, sse, n) = normal_equations(camera, &pose, corr, inl.iter().map(|&i| i as usize));
     if n > 3 {
@@ -455,13 +466,16 @@ pub fn refine_pose<C: CameraProjection>(
         };
         return Ok(out);
     }
-    let rmse_ok = prior_inl.is_empty() || rmse <= prior_rmse;
-    if n_ref < prior_inl.len() || !rmse_ok {
+    // The RMSEs over the two inlier sets are not comparable (a prior that explains one point
+    // by chance has a tiny RMSE), so the error criterion is the truncated quadratic (MSAC)
+    // cost over ALL correspondences, sum(min(e², τ²)): it only drops if the errors do.
+    let cost_ok = ref_cost <= prior_cost;
+    if n_ref < prior_inl.len() || !cost_ok {
         out.outcome = RefineOutcome::NotBetter {
             prior_inliers: prior_inl.len(),
             refined_inliers: n_ref,
-            prior_rmse_px: prior_rmse,
-            refined_rmse_px: rmse,
+            prior_cost_px2: prior_cost,
+            refined_cost_px2: ref_cost,
         };
         return Ok(out);
     }
@@ -612,7 +626,7 @@ pub(crate) mod tests {
         let r = refine_pose(&cam, &truth, &corr, &RefineConfig::default()).expect("ok");
         let dc = (r.pose.center_in_a() - truth.center_in_a()).norm();
         assert!(dc < 0.005, "{dc}");
-        assert!(r.reprojection_rmse_px <= r.prior_rmse_px + 1e-12 || !r.accepted);
+        assert!(r.cost_px2 <= r.prior_cost_px2 || !r.accepted);
     }
 
     #[test]
