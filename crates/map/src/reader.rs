@@ -44,14 +44,25 @@ impl AlignedBytes {
         }
     }
 
-    /// Reads a whole file into an aligned buffer.
+    /// Reads a whole file into an aligned buffer (one allocation of the file's size).
     pub fn read_file(path: &Path) -> Result<Self, MapError> {
-        let bytes = std::fs::read(path).map_err(|source| MapError::Io {
-            path: path.to_path_buf(),
-            action: "read",
-            source,
-        })?;
-        Ok(Self::copy_from(&bytes))
+        use std::io::Read as _;
+        let io = |action: &'static str| {
+            move |source| MapError::Io {
+                path: path.to_path_buf(),
+                action,
+                source,
+            }
+        };
+        let mut file = std::fs::File::open(path).map_err(io("open"))?;
+        let len = file.metadata().map_err(io("stat"))?.len();
+        let len = usize::try_from(len)
+            .map_err(|_| io("read")(std::io::Error::other("file larger than the address space")))?;
+        let mut blocks = vec![Block16([0; 16]); len.div_ceil(16)];
+        let dst: &mut [u8] = bytemuck::cast_slice_mut(&mut blocks);
+        let dst = dst.get_mut(..len).unwrap_or_default();
+        file.read_exact(dst).map_err(io("read"))?;
+        Ok(Self { blocks, len })
     }
 
     /// Mutable access to the bytes (for tests that corrupt a map).

@@ -125,6 +125,37 @@ fn open_reads_a_file_and_names_missing_ones() {
     }
 }
 
+#[test]
+fn replacing_by_rename_leaves_an_open_map_intact() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("m.mdm");
+    let a = synthetic_map_input(500, 1);
+    let b = synthetic_map_input(800, 2);
+    mapdelta_map::write_map_file(&a, &WriteOptions::default(), &path).unwrap();
+    let old = Map::open(&path).unwrap();
+    mapdelta_map::write_map_file(&b, &WriteOptions::default(), &path).unwrap();
+    // The open map still sees the old, intact file; a new open sees the new one.
+    old.verify().unwrap();
+    assert_eq!(old.len(), 500);
+    assert_eq!(Map::open(&path).unwrap().len(), 800);
+}
+
+#[test]
+fn empty_and_tiny_files_are_rejected() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("empty.mdm");
+    std::fs::write(&path, b"").unwrap();
+    assert!(Map::open(&path).is_err());
+    std::fs::write(&path, b"\x89MDMAP\r\n").unwrap();
+    assert!(matches!(Map::open(&path), Err(MapError::Truncated { .. })));
+    std::fs::write(
+        &path,
+        b"PK\x03\x04 definitely not a map, but longer than the preamble",
+    )
+    .unwrap();
+    assert!(matches!(Map::open(&path), Err(MapError::BadMagic { .. })));
+}
+
 /// A random camera pose looking at the synthetic block, and a random field of view.
 fn random_frustum(rng: &mut SplitMix64) -> (Frustum, UnitQuaternion<f64>, Vector3<f64>) {
     let center = Vector3::new(
