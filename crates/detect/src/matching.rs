@@ -32,6 +32,13 @@ pub struct MatchConfig {
     /// Stricter absolute limit applied when a feature has a single candidate (no ratio test
     /// is possible, so the distance alone must make the match unambiguous).
     pub max_distance_sq_single: u32,
+    /// The second-best distance of the ratio test is taken over every map point within
+    /// `max(own radius, ratio_radius_px)` of the feature, not only over the points whose search
+    /// circle contains it, while the match itself must lie inside its own circle. The ratio
+    /// test measures how distinctive a descriptor is in its neighbourhood; with tight circles
+    /// (second pass, ~4 px) most features would otherwise have one or two candidates and the
+    /// test would lose its power. 0 disables it.
+    pub ratio_radius_px: f32,
     /// Grid cell size in pixels (> 0). Performance only: results do not depend on it.
     pub cell_size_px: f32,
     /// Search radii above this are clamped to it (guards the grid against absurd radii).
@@ -47,6 +54,8 @@ pub const DEFAULT_MAX_DISTANCE_SQ: u32 = 358 * 358;
 /// leave-one-out matches are closer than 210-250, and only 1 % of unrelated descriptor pairs
 /// are; `docs/detect.md`).
 pub const DEFAULT_MAX_DISTANCE_SQ_SINGLE: u32 = 250 * 250;
+/// Default neighbourhood of the ratio test.
+pub const DEFAULT_RATIO_RADIUS_PX: f32 = 12.0;
 /// Default grid cell size.
 pub const DEFAULT_CELL_SIZE_PX: f32 = 16.0;
 /// Default radius clamp.
@@ -58,6 +67,7 @@ impl Default for MatchConfig {
             ratio: DEFAULT_RATIO,
             max_distance_sq: DEFAULT_MAX_DISTANCE_SQ,
             max_distance_sq_single: DEFAULT_MAX_DISTANCE_SQ_SINGLE,
+            ratio_radius_px: DEFAULT_RATIO_RADIUS_PX,
             cell_size_px: DEFAULT_CELL_SIZE_PX,
             max_radius_px: DEFAULT_MAX_RADIUS_PX,
         }
@@ -79,6 +89,13 @@ impl MatchConfig {
                 field: "MatchConfig::cell_size_px",
                 value: self.cell_size_px.to_string(),
                 reason: "must be finite and >= 1",
+            });
+        }
+        if !(self.ratio_radius_px.is_finite() && self.ratio_radius_px >= 0.0) {
+            return Err(DetectError::InvalidConfig {
+                field: "MatchConfig::ratio_radius_px",
+                value: self.ratio_radius_px.to_string(),
+                reason: "must be finite and >= 0",
             });
         }
         if !(self.max_radius_px.is_finite() && self.max_radius_px > 0.0) {
@@ -175,6 +192,8 @@ struct Grid {
     xs: Vec<f32>,
     ys: Vec<f32>,
     r2: Vec<f32>,
+    /// Squared ratio-test radius, `max(r, ratio_radius)²`.
+    r2w: Vec<f32>,
     pidx: Vec<u32>,
     /// Per local index: the point's descriptor, copied so a neighbourhood's descriptors are
     /// contiguous in memory (copying reads the map sequentially; without it every candidate
@@ -226,6 +245,7 @@ impl Grid {
         radii: &[f32],
         map_descriptors: &[Descriptor],
         cell_size_px: f32,
+        ratio_radius_px: f32,
     ) -> Grid {
         let mut x_min = f32::INFINITY;
         let mut y_min = f32::INFINITY;
@@ -240,7 +260,7 @@ impl Grid {
             y_min = y_min.min(p.pixel_px[1]);
             x_max = x_max.max(p.pixel_px[0]);
             y_max = y_max.max(p.pixel_px[1]);
-            max_radius = max_radius.max(r);
+            max_radius = max_radius.max(r.max(ratio_radius_px));
         }
         let mut grid = Grid {
             x0: 0.0,
@@ -255,6 +275,7 @@ impl Grid {
             xs: Vec::new(),
             ys: Vec::new(),
             r2: Vec::new(),
+            r2w: Vec::new(),
             pidx: Vec::new(),
             desc: Vec::new(),
         };
@@ -283,6 +304,7 @@ impl Grid {
         grid.xs.reserve_exact(n);
         grid.ys.reserve_exact(n);
         grid.r2.reserve_exact(n);
+        grid.r2w.reserve_exact(n);
         grid.pidx.reserve_exact(n);
         let mut counts = vec![0u32; n_cells + 1];
         grid.cell_max_radius = vec![-1.0; n_cells];
@@ -293,11 +315,13 @@ impl Grid {
             let c = grid.cell_of(p.pixel_px[0], p.pixel_px[1]);
             if let (Some(k), Some(m)) = (counts.get_mut(c + 1), grid.cell_max_radius.get_mut(c)) {
                 *k += 1;
-                *m = m.max(r);
+                *m = m.max(r.max(ratio_radius_px));
             }
             grid.xs.push(p.pixel_px[0]);
             grid.ys.push(p.pixel_px[1]);
             grid.r2.push(r * r);
+            let rw = r.max(ratio_radius_px);
+            grid.r2w.push(rw * rw);
             grid.pidx.push(pi);
         }
         for i in 1..counts.len() {
@@ -456,7 +480,13 @@ pub fn directed_match(
         .iter()
         .map(|p| effective_radius(p, cfg.max_radius_px))
         .collect();
-    let grid = Grid::build(projected, &radii, map_descriptors, cfg.cell_size_px);
+    let grid = Grid::build(
+        projected,
+        &radii,
+        map_descriptors,
+        cfg.cell_size_px,
+        cfg.ratio_radius_px,
+    );
     let mut stats = MatchStats {
         points_bucketed: grid.xs.len() as u32,
         grid_cells: (grid.cols * grid.rows) as u32,
@@ -475,8 +505,9 @@ pub fn directed_match(
         .filter_map(|(fi, kp)| grid.sort_key(kp.x_px, kp.y_px).map(|c| (fi as u32, c)))
         .collect();
     let order = counting_sort(&keyed, grid.cols * grid.rows);
-    let mut in_circle: Vec<u32> = Vec::new();
+    // Candidates within the ratio-test radius, and whether each is inside its own circle.
     let mut local_idx: Vec<u32> = Vec::new();
+    let mut inside: Vec<bool> = Vec::new();
     for &fi in &order {
         let (Some(kp), Some(desc)) = (
             features.keypoints.get(fi as usize),
@@ -484,26 +515,32 @@ pub fn directed_match(
         ) else {
             continue;
         };
-        in_circle.clear();
         local_idx.clear();
+        inside.clear();
         let (x, y) = (kp.x_px, kp.y_px);
+        let mut n_inside = 0usize;
         grid.for_each_candidate_range(x, y, |a, b| {
-            let (Some(xs), Some(ys), Some(r2)) =
-                (grid.xs.get(a..b), grid.ys.get(a..b), grid.r2.get(a..b))
-            else {
+            let (Some(xs), Some(ys), Some(r2), Some(r2w)) = (
+                grid.xs.get(a..b),
+                grid.ys.get(a..b),
+                grid.r2.get(a..b),
+                grid.r2w.get(a..b),
+            ) else {
                 return;
             };
-            for (k, ((&px, &py), &rr)) in xs.iter().zip(ys).zip(r2).enumerate() {
+            for (k, (((&px, &py), &rr), &rw)) in xs.iter().zip(ys).zip(r2).zip(r2w).enumerate() {
                 let dx = x - px;
                 let dy = y - py;
-                if dx * dx + dy * dy <= rr {
-                    let l = a + k;
-                    in_circle.push(grid.pidx.get(l).copied().unwrap_or(u32::MAX));
-                    local_idx.push(l as u32);
+                let d2 = dx * dx + dy * dy;
+                if d2 <= rw {
+                    let own = d2 <= rr;
+                    n_inside += usize::from(own);
+                    local_idx.push((a + k) as u32);
+                    inside.push(own);
                 }
             }
         });
-        if in_circle.is_empty() {
+        if n_inside == 0 {
             continue;
         }
         let b2 = best_two(desc, &grid.desc, &local_idx);
@@ -511,21 +548,41 @@ pub fn directed_match(
         let Some(pos) = b2.best else {
             continue;
         };
+        // The match is the best candidate inside its own circle; the ratio test compares it
+        // with the best other candidate of the whole neighbourhood.
+        let (best_pos, best_d, other_d) = if inside.get(pos as usize).copied().unwrap_or(false) {
+            (pos as usize, b2.best_distance_sq, b2.second_distance_sq)
+        } else {
+            let mut best = (usize::MAX, u32::MAX);
+            for (k, (&l, &own)) in local_idx.iter().zip(&inside).enumerate() {
+                if own {
+                    if let Some(d) = grid.desc.get(l as usize) {
+                        let dist = crate::distance::distance_sq(desc, d);
+                        if dist < best.1 {
+                            best = (k, dist);
+                        }
+                    }
+                }
+            }
+            (best.0, best.1, b2.best_distance_sq)
+        };
         let single = b2.candidates == 1;
         let limit = if single {
             cfg.max_distance_sq_single.min(cfg.max_distance_sq)
         } else {
             cfg.max_distance_sq
         };
-        let verdict = if b2.best_distance_sq > limit {
+        let verdict = if best_d > limit {
             Err(UnmatchedReason::DistanceTooLarge)
-        } else if !single
-            && (f64::from(b2.best_distance_sq) >= ratio_sq * f64::from(b2.second_distance_sq))
-        {
+        } else if !single && (f64::from(best_d) >= ratio_sq * f64::from(other_d)) {
             Err(UnmatchedReason::Ambiguous)
         } else {
-            let pi = in_circle.get(pos as usize).copied().unwrap_or(u32::MAX);
-            Ok((pi, b2.best_distance_sq, single))
+            let pi = local_idx
+                .get(best_pos)
+                .and_then(|&l| grid.pidx.get(l as usize))
+                .copied()
+                .unwrap_or(u32::MAX);
+            Ok((pi, best_d, single))
         };
         if let Some(slot) = candidate.get_mut(fi as usize) {
             *slot = verdict;
@@ -631,6 +688,7 @@ mod tests {
         MatchConfig {
             max_distance_sq: 1_000_000,
             max_distance_sq_single: 1_000_000,
+            ratio_radius_px: 0.0,
             ..MatchConfig::default()
         }
     }
@@ -670,6 +728,41 @@ mod tests {
         let proj = [pp(2, 10.0, 10.0, 5.0), pp(1, 11.0, 10.0, 5.0)];
         let r = directed_match(&proj, &map3, &f, &c).expect("valid");
         assert_eq!(r.matches.len(), 1, "0.49 < 0.5");
+    }
+
+    #[test]
+    fn ratio_test_looks_at_the_whole_neighbourhood() {
+        // Feature at (50, 50). Point 0 (radius 3, contains it) is at distance 90; point 1 sits
+        // 8 px away with radius 3 (does not contain the feature) and distance 100. Without the
+        // ratio radius point 0 is a single candidate and matches; with a 12 px ratio radius the
+        // test sees 90/100 = 0.9 and rejects it as ambiguous.
+        let q = [0u8; 128];
+        let map = vec![desc_at(90 * 90), desc_at(100 * 100), desc_at(50 * 50)];
+        let f = features(&[(50.0, 50.0)], &[q]);
+        let proj = [pp(0, 51.0, 50.0, 3.0), pp(1, 58.0, 50.0, 3.0)];
+        let r = directed_match(&proj, &map, &f, &cfg()).expect("valid");
+        assert_eq!(r.matches.len(), 1);
+        let wide = MatchConfig {
+            ratio_radius_px: 12.0,
+            ..cfg()
+        };
+        let r = directed_match(&proj, &map, &f, &wide).expect("valid");
+        assert_eq!(r.unmatched_reasons, vec![UnmatchedReason::Ambiguous]);
+        // The closest descriptor outside the circle (point 2, distance 50) is never the match
+        // itself: 90/50 fails, and point 2 stays unseen.
+        let proj = [pp(0, 51.0, 50.0, 3.0), pp(2, 58.0, 50.0, 3.0)];
+        let r = directed_match(&proj, &map, &f, &wide).expect("valid");
+        assert!(r.matches.is_empty());
+        assert_eq!(r.unseen_points, vec![0, 1]);
+        // A distinctive match passes: 50 inside vs 100 outside.
+        let proj = [pp(2, 51.0, 50.0, 3.0), pp(1, 58.0, 50.0, 3.0)];
+        let r = directed_match(&proj, &map, &f, &wide).expect("valid");
+        assert_eq!(r.matches.len(), 1);
+        assert_eq!(r.matches[0].map_index, 2);
+        // Only points outside every circle: no candidate at all.
+        let f2 = features(&[(54.5, 50.0)], &[q]);
+        let r = directed_match(&proj, &map, &f2, &wide).expect("valid");
+        assert_eq!(r.unmatched_reasons, vec![UnmatchedReason::NoCandidate]);
     }
 
     #[test]
