@@ -49,6 +49,14 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 cfg.detector.regions.min_features = v as usize;
             }
             let run = run_simulation(&scene, &cfg)?;
+            if let (Some(dir), 1) = (std::env::var_os("SIM_PNG_DIR"), seed) {
+                let dir = std::path::PathBuf::from(dir);
+                std::fs::create_dir_all(&dir)?;
+                for f in &run.frames {
+                    let path = dir.join(format!("trial{trial}_{:04}.png", f.seq));
+                    mapdelta_sim::annotate::write_png(f, 1280, 720, &path)?;
+                }
+            }
             let m = run.metrics;
             tp += m.true_positives;
             fp += m.false_positives;
