@@ -1,0 +1,310 @@
+//! Results of a frame and where they go: the [`DetectionSink`] trait, a JSONL file sink and
+//! an in-memory sink. (The daemon adds a zenoh sink behind the same trait.)
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use mapdelta_mav::buffer::AltitudeSource;
+use serde::{Deserialize, Serialize};
+
+use crate::counters::StageTimes;
+use crate::stages::PoseSource;
+
+/// One change region of a frame.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RegionOut {
+    /// `[x_min, y_min, x_max, y_max]`, pixels, origin at the image's top-left corner.
+    pub bbox_px: [f32; 4],
+    /// Unmatched features in the cluster.
+    pub features: usize,
+    /// Score in [0, 1].
+    pub score: f32,
+    /// Features per 1000 px² of the box.
+    pub density: f32,
+}
+
+/// Everything the pipeline learned about one processed frame.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FrameResult {
+    /// Image sequence number.
+    pub seq: u32,
+    /// Exposure time, UNIX µs (`None` while the vehicle clock offset is unknown).
+    pub exposure_time_us: Option<u64>,
+    /// Exposure time on the vehicle's boot clock, µs.
+    pub exposure_boot_us: u64,
+    /// Features extracted.
+    pub frame_features: usize,
+    /// Map points projected into the frame (final pass).
+    pub projected_points: usize,
+    /// Matches of the first pass (reported pose).
+    pub first_pass_matches: usize,
+    /// Matches of the final pass.
+    pub matches: usize,
+    /// Which pose the final pass used.
+    pub pose_source: PoseSource,
+    /// Which height the MAVLink position used.
+    pub altitude_source: AltitudeSource,
+    /// Refinement inliers and RMSE, if refinement ran.
+    pub refine_inliers: Option<usize>,
+    /// Refinement RMSE over its inliers, pixels.
+    pub refine_rmse_px: Option<f64>,
+    /// Camera centre of the final pass, ENU metres.
+    pub camera_center_enu_m: [f64; 3],
+    /// The change regions.
+    pub regions: Vec<RegionOut>,
+    /// Stage durations, µs.
+    pub times: StageTimes,
+    /// Annotated image written, if any.
+    pub annotated: Option<PathBuf>,
+}
+
+/// One line of `detections.jsonl`: one change region.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DetectionRecord {
+    /// Image sequence number.
+    pub frame: u32,
+    /// Exposure time, UNIX µs; the vehicle boot time in µs when `time_base` is `boot`.
+    pub time_usec: u64,
+    /// `unix` or `boot` (no clock offset known yet).
+    #[serde(default)]
+    pub time_base: String,
+    /// `[x_min, y_min, x_max, y_max]`, pixels, origin at the top-left image corner.
+    pub bbox: [f32; 4],
+    /// Unmatched features in the region.
+    pub features: usize,
+    /// Region score in [0, 1].
+    pub score: f32,
+    /// Class label (classification is a later stage).
+    pub label: Option<String>,
+    /// Label confidence.
+    pub label_confidence: Option<f32>,
+    /// Features per 1000 px².
+    #[serde(default)]
+    pub density: f32,
+    /// `mavlink` or `refined`.
+    #[serde(default)]
+    pub pose_source: String,
+    /// `gnss_ellipsoid` or `configured_geoid_separation`.
+    #[serde(default)]
+    pub altitude_source: String,
+    /// Features of the whole frame.
+    #[serde(default)]
+    pub frame_features: usize,
+    /// Matches of the final pass.
+    #[serde(default)]
+    pub matches: usize,
+    /// Stage durations of this frame, milliseconds.
+    #[serde(default)]
+    pub stage_ms: BTreeMap<String, f64>,
+}
+
+fn snake<T: Serialize>(v: &T) -> String {
+    match serde_json::to_value(v) {
+        Ok(serde_json::Value::String(s)) => s,
+        _ => String::new(),
+    }
+}
+
+impl FrameResult {
+    /// The JSONL records of this frame (one per region).
+    pub fn records(&self) -> Vec<DetectionRecord> {
+        let stage_ms: BTreeMap<String, f64> = self
+            .times
+            .0
+            .iter()
+            .map(|(s, us)| (s.as_str().to_string(), *us as f64 / 1000.0))
+            .collect();
+        self.regions
+            .iter()
+            .map(|r| DetectionRecord {
+                frame: self.seq,
+                time_usec: self.exposure_time_us.unwrap_or(self.exposure_boot_us),
+                time_base: if self.exposure_time_us.is_some() {
+                    "unix".into()
+                } else {
+                    "boot".into()
+                },
+                bbox: r.bbox_px,
+                features: r.features,
+                score: r.score,
+                label: None,
+                label_confidence: None,
+                density: r.density,
+                pose_source: snake(&self.pose_source),
+                altitude_source: snake(&self.altitude_source),
+                frame_features: self.frame_features,
+                matches: self.matches,
+                stage_ms: stage_ms.clone(),
+            })
+            .collect()
+    }
+}
+
+/// A sink error.
+#[derive(Debug, thiserror::Error)]
+pub enum SinkError {
+    /// Writing failed.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// Destination.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// Encoding failed.
+    #[error("encoding a detection record: {0}")]
+    Encode(#[from] serde_json::Error),
+}
+
+/// Where processed frames go. Called from the sink stage only (one caller at a time).
+pub trait DetectionSink: Send {
+    /// One processed frame (with zero or more regions).
+    fn frame(&mut self, result: &FrameResult) -> Result<(), SinkError>;
+    /// End of stream: flush.
+    fn finish(&mut self) -> Result<(), SinkError>;
+}
+
+/// Writes one [`DetectionRecord`] per line.
+#[derive(Debug)]
+pub struct JsonlSink {
+    path: PathBuf,
+    out: std::io::BufWriter<std::fs::File>,
+    records: u64,
+}
+
+impl JsonlSink {
+    /// Creates (truncates) `path`.
+    pub fn create(path: &Path) -> Result<Self, SinkError> {
+        let f = std::fs::File::create(path).map_err(|source| SinkError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            out: std::io::BufWriter::new(f),
+            records: 0,
+        })
+    }
+
+    /// Records written.
+    pub fn records(&self) -> u64 {
+        self.records
+    }
+}
+
+impl DetectionSink for JsonlSink {
+    fn frame(&mut self, result: &FrameResult) -> Result<(), SinkError> {
+        for rec in result.records() {
+            let line = serde_json::to_string(&rec)?;
+            writeln!(self.out, "{line}").map_err(|source| SinkError::Io {
+                path: self.path.clone(),
+                source,
+            })?;
+            self.records += 1;
+        }
+        Ok(())
+    }
+
+    fn finish(&mut self) -> Result<(), SinkError> {
+        self.out.flush().map_err(|source| SinkError::Io {
+            path: self.path.clone(),
+            source,
+        })
+    }
+}
+
+/// Keeps every frame result in memory (tests, evaluation).
+#[derive(Debug, Default, Clone)]
+pub struct MemorySink {
+    /// Results in arrival order.
+    pub frames: std::sync::Arc<std::sync::Mutex<Vec<FrameResult>>>,
+}
+
+impl DetectionSink for MemorySink {
+    fn frame(&mut self, result: &FrameResult) -> Result<(), SinkError> {
+        if let Ok(mut v) = self.frames.lock() {
+            v.push(result.clone());
+        }
+        Ok(())
+    }
+    fn finish(&mut self) -> Result<(), SinkError> {
+        Ok(())
+    }
+}
+
+/// Reads a detections file back (blank lines skipped); errors name the line.
+pub fn read_detections(path: &Path) -> Result<Vec<DetectionRecord>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            serde_json::from_str(l).map_err(|e| format!("{}:{}: {e}", path.display(), i + 1))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::counters::Stage;
+
+    fn result() -> FrameResult {
+        let mut times = StageTimes::default();
+        times.add(Stage::Extract, 1500);
+        FrameResult {
+            seq: 7,
+            exposure_time_us: Some(1_717_254_601_936_598),
+            exposure_boot_us: 1_936_598,
+            frame_features: 1600,
+            projected_points: 900,
+            first_pass_matches: 400,
+            matches: 500,
+            pose_source: PoseSource::Refined,
+            altitude_source: AltitudeSource::GnssEllipsoid,
+            refine_inliers: Some(450),
+            refine_rmse_px: Some(1.2),
+            camera_center_enu_m: [1.0, 2.0, 3.0],
+            regions: vec![RegionOut {
+                bbox_px: [10.0, 20.0, 30.5, 40.0],
+                features: 25,
+                score: 0.995,
+                density: 1.5,
+            }],
+            times,
+            annotated: None,
+        }
+    }
+
+    #[test]
+    fn jsonl_records_have_the_required_fields() {
+        let t = tempfile::tempdir().expect("tempdir");
+        let p = t.path().join("d.jsonl");
+        let mut s = JsonlSink::create(&p).expect("create");
+        s.frame(&result()).expect("write");
+        let mut empty = result();
+        empty.regions.clear();
+        s.frame(&empty).expect("write");
+        s.finish().expect("flush");
+        assert_eq!(s.records(), 1);
+        let text = std::fs::read_to_string(&p).expect("read");
+        let v: serde_json::Value =
+            serde_json::from_str(text.lines().next().expect("one line")).expect("json");
+        assert_eq!(v["frame"], 7);
+        assert_eq!(v["time_usec"], 1_717_254_601_936_598u64);
+        assert_eq!(v["time_base"], "unix");
+        assert_eq!(v["bbox"], serde_json::json!([10.0, 20.0, 30.5, 40.0]));
+        assert_eq!(v["features"], 25);
+        assert!((v["score"].as_f64().expect("score") - 0.995).abs() < 1e-6);
+        assert!(v["label"].is_null() && v["label_confidence"].is_null());
+        assert_eq!(v["pose_source"], "refined");
+        assert_eq!(v["altitude_source"], "gnss_ellipsoid");
+        assert_eq!(v["stage_ms"]["extract"], 1.5);
+        let back = read_detections(&p).expect("read back");
+        assert_eq!(back, result().records());
+        std::fs::write(&p, "{\"frame\": 1}\n").expect("write");
+        let err = read_detections(&p).expect_err("missing fields");
+        assert!(err.contains("d.jsonl:1"), "{err}");
+    }
+}

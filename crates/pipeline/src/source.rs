@@ -1,0 +1,492 @@
+//! Frame sources: a recorded flight directory and a watched directory a camera writes into.
+//! (V4L2 capture is not implemented yet.)
+//!
+//! A source yields [`SourceFrame`]s: a sequence number, how to find its exposure time, and
+//! where the encoded image is. Reading and decoding happen later, on the compute pool, so a
+//! frame dropped by the overload policy costs no I/O.
+
+use std::collections::{BTreeMap, HashSet};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use mapdelta_mav::ingest::{read_frames_csv, FrameRow, FramesCsvError};
+use mapdelta_mav::message::StampedMessage;
+use mapdelta_mav::tlog::{TlogError, TlogReader, TlogReaderConfig, TlogStats};
+use tokio::sync::mpsc;
+
+/// A flight directory or watched directory that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    /// A required file or directory is missing.
+    #[error("{}: {what} not found", path.display())]
+    Missing {
+        /// The path looked for.
+        path: PathBuf,
+        /// What it should have been.
+        what: &'static str,
+    },
+    /// `frames.csv` is malformed (the error names file and line).
+    #[error(transparent)]
+    FramesCsv(#[from] FramesCsvError),
+    /// Two rows of `frames.csv` carry the same sequence number.
+    #[error("{}:{line}: sequence number {seq} already used on line {first_line}", path.display())]
+    DuplicateSeq {
+        /// File.
+        path: PathBuf,
+        /// 1-based line of the repeat.
+        line: usize,
+        /// 1-based line of the first use.
+        first_line: usize,
+        /// The sequence number.
+        seq: u32,
+    },
+    /// A row's file name leaves the flight directory (absolute or `..`).
+    #[error("{}:{line}: image path {filename:?} must be relative and inside the flight directory", path.display())]
+    UnsafePath {
+        /// File.
+        path: PathBuf,
+        /// 1-based line.
+        line: usize,
+        /// The offending name.
+        filename: String,
+    },
+    /// The telemetry log could not be opened or read.
+    #[error("{}: {source}", path.display())]
+    Tlog {
+        /// The log.
+        path: PathBuf,
+        /// Cause.
+        source: TlogError,
+    },
+    /// The telemetry log holds no decodable message.
+    #[error("{}: no MAVLink message could be decoded ({stats:?})", path.display())]
+    EmptyTlog {
+        /// The log.
+        path: PathBuf,
+        /// Reader counters.
+        stats: Box<TlogStats>,
+    },
+    /// Listing a watched directory failed.
+    #[error("{}: cannot list: {source}", path.display())]
+    List {
+        /// Directory.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+}
+
+/// How a frame's exposure time is found.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameTime {
+    /// Known exposure (trigger) time, UNIX µs (a `frames.csv` row; values below 1e15 are
+    /// vehicle boot times, mapped with the clock offset).
+    Stamped(u64),
+    /// Look it up in the telemetry's trigger table by the frame's sequence number
+    /// (CAMERA_TRIGGER `seq`, else CAMERA_IMAGE_CAPTURED `image_index`).
+    Trigger,
+}
+
+/// Where the encoded image is.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum FrameData {
+    /// A JPEG or PNG file.
+    File(PathBuf),
+    /// Encoded bytes already in memory.
+    Encoded(Vec<u8>),
+}
+
+/// One frame from a source.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SourceFrame {
+    /// Image sequence number (= CAMERA_TRIGGER seq).
+    pub seq: u32,
+    /// Exposure time or how to find it.
+    pub time: FrameTime,
+    /// The image.
+    pub data: FrameData,
+}
+
+/// A recorded flight: `frames.csv` (`seq,time_usec,filename`), `frames/`, `flight.tlog`.
+#[derive(Debug, Clone)]
+pub struct FlightDir {
+    /// The directory.
+    pub dir: PathBuf,
+    /// Rows of `frames.csv`, in file order.
+    pub frames: Vec<FrameRow>,
+    /// Path of `flight.tlog`.
+    pub tlog: PathBuf,
+}
+
+impl FlightDir {
+    /// Opens and checks a flight directory: `frames.csv` must parse, sequence numbers must be
+    /// unique, image names relative; `flight.tlog` must exist. Missing image files are not an
+    /// error here: such frames are dropped as `read` when their turn comes.
+    pub fn open(dir: &Path) -> Result<Self, SourceError> {
+        if !dir.is_dir() {
+            return Err(SourceError::Missing {
+                path: dir.to_path_buf(),
+                what: "flight directory",
+            });
+        }
+        let csv = dir.join("frames.csv");
+        if !csv.is_file() {
+            return Err(SourceError::Missing {
+                path: csv,
+                what: "frames.csv",
+            });
+        }
+        let tlog = dir.join("flight.tlog");
+        if !tlog.is_file() {
+            return Err(SourceError::Missing {
+                path: tlog,
+                what: "flight.tlog",
+            });
+        }
+        let frames = read_frames_csv(&csv)?;
+        let mut first: BTreeMap<u32, usize> = BTreeMap::new();
+        for (i, row) in frames.iter().enumerate() {
+            // Data rows start on line 2 (after the header). Blank lines are skipped by the
+            // parser, so this is the line among non-blank rows; frames.csv has none in practice.
+            let line = i + 2;
+            if let Some(&first_line) = first.get(&row.seq) {
+                return Err(SourceError::DuplicateSeq {
+                    path: csv,
+                    line,
+                    first_line,
+                    seq: row.seq,
+                });
+            }
+            first.insert(row.seq, line);
+            let p = Path::new(&row.filename);
+            if row.filename.is_empty()
+                || p.is_absolute()
+                || p.components()
+                    .any(|c| !matches!(c, std::path::Component::Normal(_)))
+            {
+                return Err(SourceError::UnsafePath {
+                    path: csv,
+                    line,
+                    filename: row.filename.clone(),
+                });
+            }
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            frames,
+            tlog,
+        })
+    }
+
+    /// The frames, in file order.
+    pub fn source_frames(&self) -> Vec<SourceFrame> {
+        self.frames
+            .iter()
+            .map(|r| SourceFrame {
+                seq: r.seq,
+                time: FrameTime::Stamped(r.time_usec),
+                data: FrameData::File(self.dir.join(&r.filename)),
+            })
+            .collect()
+    }
+
+    /// Reads the whole telemetry log (damaged records are counted and skipped by the reader).
+    pub fn read_telemetry(
+        &self,
+        cfg: TlogReaderConfig,
+    ) -> Result<(Vec<StampedMessage>, TlogStats), SourceError> {
+        let tlog_err = |source| SourceError::Tlog {
+            path: self.tlog.clone(),
+            source,
+        };
+        let mut reader = TlogReader::open(&self.tlog, cfg).map_err(tlog_err)?;
+        let mut out = Vec::new();
+        while let Some(m) = reader.next_message().map_err(tlog_err)? {
+            out.push(m);
+        }
+        let stats = reader.stats();
+        if out.is_empty() {
+            return Err(SourceError::EmptyTlog {
+                path: self.tlog.clone(),
+                stats: Box::new(stats),
+            });
+        }
+        Ok((out, stats))
+    }
+}
+
+/// The sequence number in an image file name: the last run of ASCII digits of the file stem
+/// (`0012.jpg` -> 12, `IMG_0034.JPG` -> 34); `None` without digits or when it overflows u32.
+pub fn seq_from_filename(path: &Path) -> Option<u32> {
+    let stem = path.file_stem()?.to_str()?;
+    let bytes = stem.as_bytes();
+    let end = bytes.iter().rposition(u8::is_ascii_digit)? + 1;
+    let start = bytes[..end]
+        .iter()
+        .rposition(|b| !b.is_ascii_digit())
+        .map_or(0, |i| i + 1);
+    stem.get(start..end)?.parse().ok()
+}
+
+fn is_image_name(path: &Path) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .map(|e| e.to_ascii_lowercase())
+        .is_some_and(|e| matches!(e.as_str(), "jpg" | "jpeg" | "png"))
+}
+
+/// A poll-based watcher of a directory a camera writes images into. A file is reported once,
+/// after its size was seen unchanged on two consecutive polls (so a file being written is
+/// not read half-way). Files whose names carry no sequence number are skipped and counted.
+#[derive(Debug)]
+pub struct DirWatcher {
+    dir: PathBuf,
+    reported: HashSet<PathBuf>,
+    /// Size seen on the previous poll, for files not yet reported.
+    pending: BTreeMap<PathBuf, u64>,
+    unnumbered: HashSet<PathBuf>,
+}
+
+impl DirWatcher {
+    /// Watches `dir`. Files already present are reported on the second poll, like new ones.
+    pub fn new(dir: &Path) -> Result<Self, SourceError> {
+        if !dir.is_dir() {
+            return Err(SourceError::Missing {
+                path: dir.to_path_buf(),
+                what: "watched directory",
+            });
+        }
+        Ok(Self {
+            dir: dir.to_path_buf(),
+            reported: HashSet::new(),
+            pending: BTreeMap::new(),
+            unnumbered: HashSet::new(),
+        })
+    }
+
+    /// Files skipped because their names have no sequence number.
+    pub fn unnumbered(&self) -> usize {
+        self.unnumbered.len()
+    }
+
+    /// One poll: the images that became complete since the last poll, ordered by sequence
+    /// number.
+    pub fn poll(&mut self) -> Result<Vec<SourceFrame>, SourceError> {
+        let entries = std::fs::read_dir(&self.dir).map_err(|source| SourceError::List {
+            path: self.dir.clone(),
+            source,
+        })?;
+        let mut ready = Vec::new();
+        let mut still_pending = BTreeMap::new();
+        for entry in entries.flatten() {
+            let path = entry.path();
+            if !is_image_name(&path) || self.reported.contains(&path) {
+                continue;
+            }
+            let Ok(meta) = entry.metadata() else { continue };
+            if !meta.is_file() {
+                continue;
+            }
+            let Some(seq) = seq_from_filename(&path) else {
+                if self.unnumbered.insert(path.clone()) {
+                    tracing::warn!(path = %path.display(), "image without a sequence number in its name: skipped");
+                }
+                continue;
+            };
+            let size = meta.len();
+            match self.pending.get(&path) {
+                Some(&prev) if prev == size && size > 0 => {
+                    self.reported.insert(path.clone());
+                    ready.push(SourceFrame {
+                        seq,
+                        time: FrameTime::Trigger,
+                        data: FrameData::File(path),
+                    });
+                }
+                _ => {
+                    still_pending.insert(path, size);
+                }
+            }
+        }
+        self.pending = still_pending;
+        ready.sort_by_key(|f| f.seq);
+        Ok(ready)
+    }
+}
+
+/// Polls `watcher` every `interval` and sends new frames into `tx` (without waiting when the
+/// queue is full: such frames are returned through `on_full`, to be counted). Ends when the
+/// receiver is gone; returns the first listing error.
+pub async fn watch_directory(
+    mut watcher: DirWatcher,
+    interval: Duration,
+    tx: mpsc::Sender<SourceFrame>,
+    mut on_full: impl FnMut(SourceFrame) + Send,
+) -> Result<(), SourceError> {
+    let mut ticker = tokio::time::interval(interval);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
+    loop {
+        ticker.tick().await;
+        if tx.is_closed() {
+            return Ok(());
+        }
+        for frame in watcher.poll()? {
+            match tx.try_send(frame) {
+                Ok(()) => {}
+                Err(mpsc::error::TrySendError::Full(f)) => on_full(f),
+                Err(mpsc::error::TrySendError::Closed(_)) => return Ok(()),
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fixture_flight(name: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../../../shared/fixtures/chimney/flights")
+            .join(name)
+    }
+
+    #[test]
+    fn sequence_numbers_from_names() {
+        assert_eq!(seq_from_filename(Path::new("frames/0012.jpg")), Some(12));
+        assert_eq!(seq_from_filename(Path::new("IMG_0034.JPG")), Some(34));
+        assert_eq!(seq_from_filename(Path::new("cam1_shot7.png")), Some(7));
+        assert_eq!(seq_from_filename(Path::new("snapshot.jpg")), None);
+        assert_eq!(seq_from_filename(Path::new("99999999999.jpg")), None);
+    }
+
+    #[test]
+    fn opens_the_fixture_flight() {
+        let dir = fixture_flight("change");
+        if !dir.is_dir() {
+            eprintln!("skipping: {} not present", dir.display());
+            return;
+        }
+        let f = FlightDir::open(&dir).expect("fixture flight");
+        assert_eq!(f.frames.len(), 12);
+        let frames = f.source_frames();
+        assert_eq!(frames[3].seq, 3);
+        assert_eq!(frames[3].time, FrameTime::Stamped(1_717_254_609_230_657));
+        assert_eq!(frames[3].data, FrameData::File(dir.join("frames/0003.jpg")));
+        let (msgs, stats) = f.read_telemetry(TlogReaderConfig::default()).expect("tlog");
+        assert_eq!(msgs.len(), 2626, "{stats:?}");
+    }
+
+    fn write(dir: &Path, name: &str, text: &str) {
+        std::fs::write(dir.join(name), text).expect("write");
+    }
+
+    #[test]
+    fn malformed_flights_name_file_and_line() {
+        let t = tempfile::tempdir().expect("tempdir");
+        let d = t.path();
+        let err = FlightDir::open(&d.join("nope")).expect_err("missing dir");
+        assert!(
+            err.to_string().contains("flight directory not found"),
+            "{err}"
+        );
+
+        let err = FlightDir::open(d).expect_err("no csv");
+        assert!(err.to_string().contains("frames.csv not found"), "{err}");
+
+        write(
+            d,
+            "frames.csv",
+            "seq,time_usec,filename\n0,1717254601936598,frames/0000.jpg\n",
+        );
+        let err = FlightDir::open(d).expect_err("no tlog");
+        assert!(err.to_string().contains("flight.tlog not found"), "{err}");
+
+        std::fs::write(d.join("flight.tlog"), b"").expect("write");
+        write(
+            d,
+            "frames.csv",
+            "seq,time_usec,filename\n0,1717254601936598,frames/0000.jpg\n1,17x,frames/0001.jpg\n",
+        );
+        let err = FlightDir::open(d).expect_err("bad time");
+        let msg = err.to_string();
+        assert!(
+            msg.contains("frames.csv:3") && msg.contains("time_usec"),
+            "{msg}"
+        );
+
+        write(
+            d,
+            "frames.csv",
+            "seq,time_usec,filename\n4,1,frames/a.jpg\n5,2,frames/b.jpg\n4,3,frames/c.jpg\n",
+        );
+        let err = FlightDir::open(d).expect_err("duplicate seq");
+        assert!(
+            err.to_string()
+                .contains("frames.csv:4: sequence number 4 already used on line 2"),
+            "{err}"
+        );
+
+        write(
+            d,
+            "frames.csv",
+            "seq,time_usec,filename\n4,1,../etc/passwd\n",
+        );
+        let err = FlightDir::open(d).expect_err("escaping path");
+        assert!(err.to_string().contains("frames.csv:2"), "{err}");
+
+        write(
+            d,
+            "frames.csv",
+            "seq,time_usec,filename\n4,1,frames/a.jpg\n",
+        );
+        let f = FlightDir::open(d).expect("valid now");
+        let err = f
+            .read_telemetry(TlogReaderConfig::default())
+            .expect_err("empty tlog");
+        assert!(err.to_string().contains("flight.tlog"), "{err}");
+    }
+
+    #[test]
+    fn watcher_reports_complete_numbered_images_once() {
+        let t = tempfile::tempdir().expect("tempdir");
+        let d = t.path();
+        let mut w = DirWatcher::new(d).expect("dir");
+        std::fs::write(d.join("0002.jpg"), b"abc").expect("write");
+        std::fs::write(d.join("0001.jpg"), b"abcd").expect("write");
+        std::fs::write(d.join("notes.txt"), b"x").expect("write");
+        std::fs::write(d.join("photo.jpg"), b"x").expect("write");
+        // First sight: sizes recorded, nothing reported yet.
+        assert!(w.poll().expect("poll").is_empty());
+        // 0002 grows between polls: still being written.
+        std::fs::write(d.join("0002.jpg"), b"abcdef").expect("write");
+        let got = w.poll().expect("poll");
+        assert_eq!(got.len(), 1);
+        assert_eq!(got[0].seq, 1);
+        assert_eq!(got[0].time, FrameTime::Trigger);
+        let got = w.poll().expect("poll");
+        assert_eq!(got.iter().map(|f| f.seq).collect::<Vec<_>>(), vec![2]);
+        assert!(w.poll().expect("poll").is_empty());
+        assert_eq!(w.unnumbered(), 1);
+        assert!(DirWatcher::new(&d.join("missing")).is_err());
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn watch_task_sends_new_files() {
+        let t = tempfile::tempdir().expect("tempdir");
+        let w = DirWatcher::new(t.path()).expect("dir");
+        std::fs::write(t.path().join("0005.png"), b"png?").expect("write");
+        let (tx, mut rx) = mpsc::channel(4);
+        let task = tokio::spawn(watch_directory(w, Duration::from_millis(100), tx, |_| {}));
+        let f = tokio::time::timeout(Duration::from_secs(5), rx.recv())
+            .await
+            .expect("within 5 s")
+            .expect("a frame");
+        assert_eq!(f.seq, 5);
+        drop(rx);
+        let r = tokio::time::timeout(Duration::from_secs(5), task)
+            .await
+            .expect("task ends when the receiver is gone")
+            .expect("join");
+        assert!(r.is_ok());
+    }
+}
