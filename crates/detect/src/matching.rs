@@ -55,7 +55,7 @@ pub const DEFAULT_MAX_DISTANCE_SQ: u32 = 358 * 358;
 /// are; `docs/detect.md`).
 pub const DEFAULT_MAX_DISTANCE_SQ_SINGLE: u32 = 250 * 250;
 /// Default neighbourhood of the ratio test.
-pub const DEFAULT_RATIO_RADIUS_PX: f32 = 12.0;
+pub const DEFAULT_RATIO_RADIUS_PX: f32 = 8.0;
 /// Default grid cell size.
 pub const DEFAULT_CELL_SIZE_PX: f32 = 16.0;
 /// Default radius clamp.
