@@ -385,6 +385,42 @@ fn detect_frame_chain_on_an_unchanged_view() {
         s.expected
     );
     assert!(det.timings.total_us >= det.timings.projection_us + det.timings.matching_us);
+    // Fallback: a subsampled first pass whose refinement is rejected must still match every
+    // feature (the first pass is repeated with all of them, from the reported pose).
+    let strict = mapdelta_detect::FrameConfig {
+        first_pass_max_features: 100,
+        refine: RefineConfig {
+            min_inliers: 1_000_000,
+            ..RefineConfig::default()
+        },
+        ..mapdelta_detect::FrameConfig::default()
+    };
+    let fb = mapdelta_detect::detect_frame(
+        &map,
+        &fx.camera,
+        &reported,
+        &PoseUncertainty::CDGNSS,
+        &features,
+        &strict,
+    )
+    .expect("detect");
+    let fr = fb.refinement.as_ref().expect("refinement ran");
+    assert!(!fr.accepted && !fb.second_pass, "{:?}", fr.outcome);
+    assert_eq!(fb.pose, reported, "the reported pose is kept");
+    assert!(fb.first_pass_matches < 100, "{}", fb.first_pass_matches);
+    let single = directed_match(
+        &fb.projection.points,
+        map.descriptors(),
+        &features,
+        &mapdelta_detect::FrameConfig::default().matching,
+    )
+    .expect("match");
+    assert_eq!(fb.matches, single, "fallback = one full pass");
+    assert!(fb.matches.matches.len() > 1000);
+    assert_eq!(
+        fb.matches.matches.len() + fb.matches.unmatched_features.len(),
+        features.len()
+    );
     // Leave-one-out removes the points only this image and one other saw, which leaves holes
     // in the map that the real map does not have, so regions are only printed above. With the
     // full map, whatever regions the clustering reports on this unchanged view must not come
