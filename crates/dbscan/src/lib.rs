@@ -78,6 +78,12 @@ pub enum DbscanError {
         /// Its y coordinate.
         y: f32,
     },
+    /// More points than u32 indices can address.
+    #[error("{count} points: at most 2^32 - 2 are supported")]
+    TooManyPoints {
+        /// The number of points given.
+        count: usize,
+    },
     /// The points span more than 1e9 cells of side eps along an axis.
     #[error("points span {extent} along an axis, more than 1e9 * eps ({eps_px})")]
     ExtentTooLarge {
@@ -169,12 +175,9 @@ impl Dbscan {
             });
         }
         let n = points.len();
-        if n > u32::MAX as usize - 1 {
+        if n >= u32::MAX as usize {
             // Indices are stored as u32; 4 billion features per frame is not a real input.
-            return Err(DbscanError::ExtentTooLarge {
-                extent: n as f64,
-                eps_px: eps,
-            });
+            return Err(DbscanError::TooManyPoints { count: n });
         }
         out.labels.clear();
         out.labels.resize(n, NOISE);
