@@ -199,6 +199,11 @@ struct Grid {
     /// contiguous in memory (copying reads the map sequentially; without it every candidate
     /// was a cache miss into the Morton-ordered map).
     desc: Vec<Descriptor>,
+    /// Per local index: the row of its descriptor in the slice candidates are compared
+    /// against (`desc` if gathered, else the caller's map descriptors).
+    didx: Vec<u32>,
+    /// Whether `desc` was gathered.
+    gathered: bool,
 }
 
 /// `floor` without a libm call (x86-64's baseline has no SSE4.1 `roundss`); exact for
@@ -212,6 +217,9 @@ fn floor_f32(v: f32) -> f32 {
         t
     }
 }
+
+/// Gather descriptors into grid order when each is expected in at least this many distances.
+const GATHER_MIN_USES: f64 = 4.0;
 
 /// Upper bound on grid cells (the cell size grows if the points spread over a larger area).
 const MAX_GRID_CELLS: f32 = 1_048_576.0;
@@ -246,6 +254,7 @@ impl Grid {
         map_descriptors: &[Descriptor],
         cell_size_px: f32,
         ratio_radius_px: f32,
+        n_features: usize,
     ) -> Grid {
         let mut x_min = f32::INFINITY;
         let mut y_min = f32::INFINITY;
@@ -278,6 +287,8 @@ impl Grid {
             r2w: Vec::new(),
             pidx: Vec::new(),
             desc: Vec::new(),
+            didx: Vec::new(),
+            gathered: false,
         };
         if x_min > x_max || y_min > y_max {
             return grid;
@@ -328,8 +339,27 @@ impl Grid {
             counts[i] += counts[i - 1];
         }
         grid.starts = counts;
-        // Gather descriptors: read in projected order (ascending map index within each frustum
-        // range, i.e. sequential), write to the local slot.
+        // Gather the descriptors into local order only when each is expected to be compared
+        // several times (the copy costs ~2 passes over 128 bytes per point): expected uses per
+        // point = features x mean ratio-circle area / grid area.
+        let n_pts = grid.xs.len().max(1) as f64;
+        let mean_area =
+            grid.r2w.iter().map(|&v| f64::from(v)).sum::<f64>() * std::f64::consts::PI / n_pts;
+        let grid_area = f64::from(x_max - x_min + 2.0 * max_radius).max(1.0)
+            * f64::from(y_max - y_min + 2.0 * max_radius).max(1.0);
+        let uses_per_point = n_features as f64 * mean_area / grid_area;
+        if uses_per_point < GATHER_MIN_USES {
+            grid.didx = grid
+                .pidx
+                .iter()
+                .map(|&pi| projected.get(pi as usize).map_or(u32::MAX, |p| p.map_index))
+                .collect();
+            return grid;
+        }
+        grid.gathered = true;
+        grid.didx = (0..grid.pidx.len() as u32).collect();
+        // Read in projected order (ascending map index within each frustum range, i.e.
+        // sequential), write to the local slot.
         let mut local_of = vec![u32::MAX; projected.len()];
         for (l, &pi) in grid.pidx.iter().enumerate() {
             if let Some(slot) = local_of.get_mut(pi as usize) {
@@ -486,7 +516,13 @@ pub fn directed_match(
         map_descriptors,
         cfg.cell_size_px,
         cfg.ratio_radius_px,
+        features.len(),
     );
+    let desc_rows: &[Descriptor] = if grid.gathered {
+        &grid.desc
+    } else {
+        map_descriptors
+    };
     let mut stats = MatchStats {
         points_bucketed: grid.xs.len() as u32,
         grid_cells: (grid.cols * grid.rows) as u32,
@@ -508,6 +544,7 @@ pub fn directed_match(
     // Candidates within the ratio-test radius, and whether each is inside its own circle.
     let mut local_idx: Vec<u32> = Vec::new();
     let mut inside: Vec<bool> = Vec::new();
+    let mut desc_idx: Vec<u32> = Vec::new();
     for &fi in &order {
         let (Some(kp), Some(desc)) = (
             features.keypoints.get(fi as usize),
@@ -516,6 +553,7 @@ pub fn directed_match(
             continue;
         };
         local_idx.clear();
+        desc_idx.clear();
         inside.clear();
         let (x, y) = (kp.x_px, kp.y_px);
         let mut n_inside = 0usize;
@@ -536,6 +574,7 @@ pub fn directed_match(
                     let own = d2 <= rr;
                     n_inside += usize::from(own);
                     local_idx.push((a + k) as u32);
+                    desc_idx.push(grid.didx.get(a + k).copied().unwrap_or(u32::MAX));
                     inside.push(own);
                 }
             }
@@ -543,7 +582,7 @@ pub fn directed_match(
         if n_inside == 0 {
             continue;
         }
-        let b2 = best_two(desc, &grid.desc, &local_idx);
+        let b2 = best_two(desc, desc_rows, &desc_idx);
         stats.distances_computed += u64::from(b2.candidates);
         let Some(pos) = b2.best else {
             continue;
@@ -554,9 +593,9 @@ pub fn directed_match(
             (pos as usize, b2.best_distance_sq, b2.second_distance_sq)
         } else {
             let mut best = (usize::MAX, u32::MAX);
-            for (k, (&l, &own)) in local_idx.iter().zip(&inside).enumerate() {
+            for (k, (&di, &own)) in desc_idx.iter().zip(&inside).enumerate() {
                 if own {
-                    if let Some(d) = grid.desc.get(l as usize) {
+                    if let Some(d) = desc_rows.get(di as usize) {
                         let dist = crate::distance::distance_sq(desc, d);
                         if dist < best.1 {
                             best = (k, dist);
