@@ -48,22 +48,24 @@ def load(out, name):
 
 
 def flann(map_desc, feat_desc, reps):
-    """Returns (build_ms, query_ms, matched map index per feature or -1)."""
+    """Returns (timings dict in ms, matched map index per feature or -1)."""
     cv2.setNumThreads(1)
     md = map_desc.astype(np.float32)
     fd = feat_desc.astype(np.float32)
-    build, query = [], []
+    build, query, build_cpu, query_cpu = [], [], [], []
     result = None
     for _ in range(reps):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         matcher = cv2.FlannBasedMatcher(dict(algorithm=1, trees=4), dict(checks=128))
         matcher.add([md])
         matcher.train()
-        t1 = time.perf_counter()
+        c1, t1 = time.thread_time(), time.perf_counter()
         knn = matcher.knnMatch(fd, k=2)
-        t2 = time.perf_counter()
+        c2, t2 = time.thread_time(), time.perf_counter()
         build.append((t1 - t0) * 1e3)
         query.append((t2 - t1) * 1e3)
+        build_cpu.append((c1 - c0) * 1e3)
+        query_cpu.append((c2 - c1) * 1e3)
         out = np.full(len(fd), -1, dtype=np.int64)
         for i, ms in enumerate(knn):
             if not ms:
@@ -86,7 +88,8 @@ def flann(map_desc, feat_desc, reps):
         for j, (_, i) in owner.items():
             final[i] = j
         result = final
-    return float(np.median(build)), float(np.median(query)), result
+    med = lambda v: float(np.median(v))
+    return dict(build=med(build), query=med(query), build_cpu=med(build_cpu), query_cpu=med(query_cpu)), result
 
 
 def score(matched, truth, known):
@@ -117,31 +120,37 @@ def main():
         m, f, t, d, d1 = load(a.out, name)
         # chimney: untriangulated keypoints have unknown truth; synthetic: all known.
         known = np.ones(len(t), bool) if name.startswith("synthetic") else (t >= 0)
-        fb, fq, fm = flann(m, f, a.flann_reps)
-        us = s["median_us"]
-        p_d, r_d, n_d, c_d = score(d, t, known)
-        p_d1, r_d1, n_d1, c_d1 = score(d1, t, known)
-        p_f, r_f, n_f, c_f = score(fm, t, known)
-        rows.append((name, s, us, fb, fq, (p_d1, r_d1, n_d1), (p_d, r_d, n_d), (p_f, r_f, n_f)))
+        fl, fm = flann(m, f, a.flann_reps)
+        st = s["stage_us"]
+        cs = s["chain_stages_us"]
+        p_d, r_d, n_d, _ = score(d, t, known)
+        p_d1, r_d1, n_d1, _ = score(d1, t, known)
+        p_f, r_f, n_f, _ = score(fm, t, known)
+        one = (st["projection"]["cpu"] + st["matching"]["cpu"]) / 1e3
+        chain_core = (cs["projection"]["cpu"] + cs["first_match_subset"]["cpu"] + cs["reprojection"]["cpu"]
+                      + cs["second_match"]["cpu"]) / 1e3
+        chain_all = chain_core + (cs["refinement"]["cpu"] + cs["regions"]["cpu"]) / 1e3
+        rows.append((name, s, one, chain_core, chain_all, fl, (p_d1, r_d1), (p_d, r_d), (p_f, r_f)))
         print(f"\n== {name}: {s['map_points']} map points, {s['features']} features, "
-              f"{s['projected']} projected, mean radius {s['mean_radius_px_first']:.1f} px")
-        print(f"  directed first pass: match {us['matching_first_only'] / 1e3:.2f} ms "
-              f"(projection {us['projection'] / 1e3:.2f} ms); precision {p_d1:.4f} recall {r_d1:.4f} ({n_d1} matches)")
-        print(f"  directed full chain: total {us['total'] / 1e3:.2f} ms = projection {us['projection'] / 1e3:.2f} "
-              f"+ match {us['matching'] / 1e3:.2f} + refine {us['refinement'] / 1e3:.2f} + second pass "
-              f"{us['second_pass'] / 1e3:.2f} + regions {us['regions'] / 1e3:.2f}; precision {p_d:.4f} recall {r_d:.4f} ({n_d} matches)")
-        print(f"  FLANN (4 trees, 128 checks, k=2, 1 thread): build {fb:.2f} ms + query {fq:.2f} ms; "
+              f"{s['projected']} projected, mean first-pass radius {s['mean_radius_px_first']:.1f} px")
+        print(f"  single pass, all features (CPU): projection {st['projection']['cpu'] / 1e3:.2f} ms + match "
+              f"{st['matching']['cpu'] / 1e3:.2f} ms ({s['distances_first']} distances); "
+              f"precision {p_d1:.4f} recall {r_d1:.4f} ({n_d1} matches)")
+        print("  chain stages (CPU ms): " + ", ".join(f"{k} {v['cpu'] / 1e3:.2f}" for k, v in cs.items())
+              + f"; projection+matching {chain_core:.2f}, + refinement + regions {chain_all:.2f}; "
+              f"detect_frame CPU {st['chain']['cpu'] / 1e3:.2f} (wall {st['chain']['wall'] / 1e3:.2f})")
+        print(f"  chain result: precision {p_d:.4f} recall {r_d:.4f} ({n_d} matches); pose error "
+              f"{[round(x, 4) for x in s['pose_error_reported']]} -> {[round(x, 4) for x in s['pose_error_final']]} "
+              f"(m, deg; {s['refine_outcome']})")
+        print(f"  FLANN (KD-tree 4 trees, 128 checks, k=2, 1 thread, CPU): build {fl['build_cpu']:.1f} ms + "
+              f"query {fl['query_cpu']:.1f} ms (wall {fl['build']:.1f} + {fl['query']:.1f}); "
               f"precision {p_f:.4f} recall {r_f:.4f} ({n_f} matches)")
-        print(f"  speed-up first pass (projection + match) vs FLANN query only: "
-              f"{fq / ((us['projection'] + us['matching_first_only']) / 1e3):.1f}x; pose error "
-              f"{s['pose_error_reported']} -> {s['pose_error_final']} ({s['refine_outcome']})")
-    print("\n| scenario | directed: proj + match (ms) | directed prec / rec | chain total (ms) | chain prec / rec | FLANN query (ms) | FLANN build (ms) | FLANN prec / rec |")
+    print("\n| scenario | directed single pass: proj + match CPU ms | prec / rec | chain proj + match CPU ms (+ refine + regions) | chain prec / rec | FLANN query CPU ms (+ build) | FLANN prec / rec | query speed-up |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- |")
-    for name, s, us, fb, fq, first, chain, fl in rows:
-        print(f"| {name} | {us['projection'] / 1e3:.2f} + {us['matching_first_only'] / 1e3:.2f} | "
-              f"{first[0]:.3f} / {first[1]:.3f} | {us['total'] / 1e3:.2f} | {chain[0]:.3f} / {chain[1]:.3f} | "
-              f"{fq:.1f} | {fb:.1f} | {fl[0]:.3f} / {fl[1]:.3f} |")
-
+    for name, s, one, core, allc, fl, first, chain, flp in rows:
+        print(f"| {name} | {one:.2f} | {first[0]:.3f} / {first[1]:.3f} | {core:.2f} ({allc:.2f}) | "
+              f"{chain[0]:.3f} / {chain[1]:.3f} | {fl['query_cpu']:.1f} (+{fl['build_cpu']:.1f}) | "
+              f"{flp[0]:.3f} / {flp[1]:.3f} | {fl['query_cpu'] / core:.0f}x |")
 
 if __name__ == "__main__":
     main()
