@@ -16,6 +16,19 @@ fn vm_hwm_kib() -> Option<u64> {
     line.split_whitespace().nth(1)?.parse().ok()
 }
 
+/// User + system CPU time of the whole process (all threads), seconds (`/proc/self/stat`,
+/// clock ticks of 10 ms).
+fn cpu_s() -> f64 {
+    let Ok(s) = std::fs::read_to_string("/proc/self/stat") else {
+        return 0.0;
+    };
+    // fields after the parenthesised command name; utime and stime are fields 14 and 15
+    let rest = s.rsplit_once(')').map_or("", |(_, r)| r);
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
+    (ticks(11) + ticks(12)) / 100.0
+}
+
 fn main() -> Result<(), String> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let path = args.first().ok_or("usage: bench_sift IMAGE [options]")?;
@@ -39,22 +52,27 @@ fn main() -> Result<(), String> {
     };
     let mut ex = Extractor::new(opts).map_err(|e| e.to_string())?;
     let mut times = Vec::new();
+    let mut cpu = Vec::new();
     let mut n = 0;
     for _ in 0..reps {
+        let c = cpu_s();
         let t = Instant::now();
         let f = ex.extract(&img).map_err(|e| e.to_string())?;
         times.push(t.elapsed().as_secs_f64());
+        cpu.push(cpu_s() - c);
         n = f.len();
     }
     times.sort_by(f64::total_cmp);
+    cpu.sort_by(f64::total_cmp);
     println!(
-        "{{\"impl\":\"mapdelta-sift\",\"width\":{},\"height\":{},\"threads\":{},\"features\":{},\"median_s\":{:.4},\"min_s\":{:.4},\"peak_rss_mib\":{:.1}}}",
+        "{{\"impl\":\"mapdelta-sift\",\"width\":{},\"height\":{},\"threads\":{},\"features\":{},\"median_s\":{:.4},\"min_s\":{:.4},\"cpu_s\":{:.3},\"peak_rss_mib\":{:.1}}}",
         img.width(),
         img.height(),
         threads,
         n,
         times[times.len() / 2],
         times[0],
+        cpu[cpu.len() / 2],
         vm_hwm_kib().unwrap_or(0) as f64 / 1024.0
     );
     Ok(())

@@ -33,18 +33,6 @@ pub(crate) struct GradView<'a> {
 }
 
 impl GradView<'_> {
-    /// (magnitude, angle) at an octave pixel; (0, 0) outside the rows held.
-    #[inline]
-    fn at(&self, x: usize, y: usize) -> (f32, f32) {
-        let i = y
-            .checked_sub(self.first_row)
-            .map(|r| 2 * (r * self.width + x));
-        match i.and_then(|i| self.data.get(i..i + 2)) {
-            Some(v) => (v[0], v[1]),
-            None => (0.0, 0.0),
-        }
-    }
-
     /// One row of (magnitude, angle) pairs.
     #[inline]
     fn row(&self, y: usize) -> &[f32] {
@@ -121,19 +109,24 @@ pub(crate) fn gradient_rows(
                 } else {
                     (0.5f32, up, down)
                 };
-                for x in 0..w {
-                    let gx = if x == 0 {
-                        cur[1] - cur[0]
-                    } else if x == w - 1 {
-                        cur[w - 1] - cur[w - 2]
-                    } else {
-                        0.5 * (cur[x + 1] - cur[x - 1])
-                    };
-                    let d = down[x] - up[x];
-                    let gy = if yscale == 1.0 { d } else { 0.5 * d };
-                    o[2 * x] = fast_sqrt_f(gx * gx + gy * gy);
+                // gx, gy into the output slots, then magnitude and angle in place: both loops
+                // are branch-free so that they vectorise
+                let (gxs, gys): (Vec<f32>, Vec<f32>) = (0..w)
+                    .map(|x| {
+                        let gx = if x == 0 {
+                            cur[1] - cur[0]
+                        } else if x == w - 1 {
+                            cur[w - 1] - cur[w - 2]
+                        } else {
+                            0.5 * (cur[x + 1] - cur[x - 1])
+                        };
+                        (gx, yscale * (down[x] - up[x]))
+                    })
+                    .unzip();
+                for ((pair, &gx), &gy) in o.chunks_exact_mut(2).zip(&gxs).zip(&gys) {
+                    pair[0] = fast_sqrt_f(gx * gx + gy * gy);
                     let a = (fast_atan2_f(gy, gx) as f64 + 2.0 * PI) as f32;
-                    o[2 * x + 1] = if a > two_pi { a - two_pi } else { a };
+                    pair[1] = if a > two_pi { a - two_pi } else { a };
                 }
             }
         });
@@ -168,16 +161,21 @@ pub(crate) fn orientations(
     let table = expn();
     let mut hist = [0f64; NBINS];
     let lim = (big_w * big_w) as f64 + 0.6;
+    let den = 2.0 * sigmaw * sigmaw;
     for ys in (-big_w).max(-yi)..=big_w.min(h - 1 - yi) {
+        let row = level.row((yi + ys) as usize);
+        let dy = (yi + ys) as f64 - k.y;
         for xs in (-big_w).max(-xi)..=big_w.min(w - 1 - xi) {
             let dx = (xi + xs) as f64 - k.x;
-            let dy = (yi + ys) as f64 - k.y;
             let r2 = dx * dx + dy * dy;
             if r2 >= lim {
                 continue;
             }
-            let wgt = fast_expn(table, r2 / (2.0 * sigmaw * sigmaw));
-            let (m, ang) = level.at((xi + xs) as usize, (yi + ys) as usize);
+            let px = 2 * (xi + xs) as usize;
+            let (Some(&m), Some(&ang)) = (row.get(px), row.get(px + 1)) else {
+                continue;
+            };
+            let wgt = fast_expn(table, r2 / den);
             let fbin = NBINS as f64 * ang as f64 / (2.0 * PI);
             let bin = floor_i64(fbin - 0.5);
             let rbin = fbin - bin as f64 - 0.5;

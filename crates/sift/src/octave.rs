@@ -274,6 +274,9 @@ fn find_candidates(d: &DogView<'_>, y0: usize, y1: usize, w: usize, peak: f64) -
     let mut out = Vec::new();
     for y in y0..y1 {
         let r = y - d.first_row;
+        if r == 0 {
+            continue;
+        }
         let (Some(g1), Some(g2)) = (d.g[1].get(r * w..r * w + w), d.g[2].get(r * w..r * w + w))
         else {
             continue;
@@ -285,17 +288,30 @@ fn find_candidates(d: &DogView<'_>, y0: usize, y1: usize, w: usize, peak: f64) -
             if !(is_max || is_min) {
                 continue;
             }
+            // the 3x3x3 neighbourhood from the four Gaussian levels' rows y-1..=y+1
+            let rows3 = |l: usize| -> Option<[&[f32]; 3]> {
+                let g = d.g.get(l)?;
+                Some([
+                    g.get((r - 1) * w..r * w)?,
+                    g.get(r * w..(r + 1) * w)?,
+                    g.get((r + 1) * w..(r + 2) * w)?,
+                ])
+            };
+            let (Some(l0), Some(l1), Some(l2), Some(l3)) = (rows3(0), rows3(1), rows3(2), rows3(3))
+            else {
+                continue;
+            };
+            let levels = [l0, l1, l2, l3];
             let mut ok = true;
-            'n: for ds in -1..=1 {
+            'n: for ds in 0..3usize {
+                let (lo, hi) = (&levels[ds], &levels[ds + 1]);
                 for dy in 0..3usize {
-                    for dx in 0..3usize {
-                        if ds == 0 && dy == 1 && dx == 1 {
+                    let (a_row, b_row) = (lo[dy], hi[dy]);
+                    for xx in x - 1..=x + 1 {
+                        if ds == 1 && dy == 1 && xx == x {
                             continue;
                         }
-                        let Some(n) = d.at(ds, x + dx - 1, y + dy - 1) else {
-                            ok = false;
-                            break 'n;
-                        };
+                        let n = b_row[xx] - a_row[xx];
                         let beats = if is_max { v > n } else { v < n };
                         if !beats {
                             ok = false;
