@@ -93,6 +93,8 @@ pub(crate) fn gradient_rows(
         .par_chunks_mut(2 * w * chunk)
         .enumerate()
         .for_each(|(ci, rows)| {
+            let mut gxs = vec![0f32; w];
+            let mut gys = vec![0f32; w];
             for (ri, o) in rows.chunks_exact_mut(2 * w).enumerate() {
                 let y = y0 + ci * chunk + ri;
                 let cur = row_of(y);
@@ -111,18 +113,14 @@ pub(crate) fn gradient_rows(
                 };
                 // gx, gy into the output slots, then magnitude and angle in place: both loops
                 // are branch-free so that they vectorise
-                let (gxs, gys): (Vec<f32>, Vec<f32>) = (0..w)
-                    .map(|x| {
-                        let gx = if x == 0 {
-                            cur[1] - cur[0]
-                        } else if x == w - 1 {
-                            cur[w - 1] - cur[w - 2]
-                        } else {
-                            0.5 * (cur[x + 1] - cur[x - 1])
-                        };
-                        (gx, yscale * (down[x] - up[x]))
-                    })
-                    .unzip();
+                gxs[0] = cur[1] - cur[0];
+                gxs[w - 1] = cur[w - 1] - cur[w - 2];
+                for (g, pair) in gxs[1..w - 1].iter_mut().zip(cur.windows(3)) {
+                    *g = 0.5 * (pair[2] - pair[0]);
+                }
+                for ((g, &d), &u) in gys.iter_mut().zip(down).zip(up) {
+                    *g = yscale * (d - u);
+                }
                 for ((pair, &gx), &gy) in o.chunks_exact_mut(2).zip(&gxs).zip(&gys) {
                     pair[0] = fast_sqrt_f(gx * gx + gy * gy);
                     let a = (fast_atan2_f(gy, gx) as f64 + 2.0 * PI) as f32;
