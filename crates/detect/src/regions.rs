@@ -212,7 +212,8 @@ pub struct ChangeRegion {
 }
 
 /// Every DBSCAN cluster of the unmatched features with its box and score, accepted or not, in
-/// cluster-label order. `camera_size_px` is (width, height) for clipping the boxes.
+/// cluster-label order. Clusters with fewer than `min_features` features cannot be reported and
+/// are not scored (score 0, default components). `camera_size_px` is (width, height) for clipping the boxes.
 ///
 /// Errors: an invalid config, or features not index-aligned. Unmatched features with
 /// non-finite positions or out-of-range indices are skipped.
@@ -274,30 +275,9 @@ pub fn candidate_regions(
     let frame_match_rate = rate(matched_feature.iter().filter(|&&m| m).count(), kps.len());
     let frame_seen_rate = rate(seen_point.iter().filter(|&&s| s).count(), projected.len());
 
-    let (width, height) = (camera_size_px.0 as f32, camera_size_px.1 as f32);
-    let mut regions = Vec::with_capacity(clustering.num_clusters);
-    let all_members = clustering.members();
-    for (label, members) in all_members.iter().enumerate() {
-        let mut indices: Vec<u32> = members
-            .iter()
-            .filter_map(|&m| feature_ids.get(m as usize).copied())
-            .collect();
-        indices.sort_unstable();
-        let box_members = members.iter().filter(|&&m| {
-            !cfg.bbox_from_core_points
-                || clustering.is_core.get(m as usize).copied().unwrap_or(false)
-        });
-        let Some(tight) = bbox_of(
-            box_members
-                .filter_map(|&m| feature_ids.get(m as usize))
-                .filter_map(|&f| kps.get(f as usize)),
-        ) else {
-            continue;
-        };
-        let area = ((tight[2] - tight[0]) * (tight[3] - tight[1])).max(1.0);
-        let density = indices.len() as f32 / area;
-
-        let inner = inset(&tight, cfg.inner_inset);
+    // The score of a cluster box (only clusters that can be reported are scored).
+    let score_region = |tight: &[f32; 4], indices: &[u32]| -> (f32, ScoreComponents) {
+        let inner = inset(tight, cfg.inner_inset);
 
         // Local match rate over the frame features in the central part.
         let (mut features_inner, mut matched_inner) = (0u32, 0u32);
@@ -366,6 +346,51 @@ pub fn candidate_regions(
             })
             .count();
         let explained_share = rate(explained, indices.len());
+        (
+            score,
+            ScoreComponents {
+                expected_inner,
+                seen_inner,
+                in_front_inner,
+                frame_seen_rate,
+                llr_occlusion,
+                features_inner,
+                matched_inner,
+                frame_match_rate,
+                llr_match,
+                explained_share,
+            },
+        )
+    };
+
+    let (width, height) = (camera_size_px.0 as f32, camera_size_px.1 as f32);
+    let mut regions = Vec::with_capacity(clustering.num_clusters);
+    let all_members = clustering.members();
+    for (label, members) in all_members.iter().enumerate() {
+        let mut indices: Vec<u32> = members
+            .iter()
+            .filter_map(|&m| feature_ids.get(m as usize).copied())
+            .collect();
+        indices.sort_unstable();
+        let box_members = members.iter().filter(|&&m| {
+            !cfg.bbox_from_core_points
+                || clustering.is_core.get(m as usize).copied().unwrap_or(false)
+        });
+        let Some(tight) = bbox_of(
+            box_members
+                .filter_map(|&m| feature_ids.get(m as usize))
+                .filter_map(|&f| kps.get(f as usize)),
+        ) else {
+            continue;
+        };
+        let area = ((tight[2] - tight[0]) * (tight[3] - tight[1])).max(1.0);
+        let density = indices.len() as f32 / area;
+
+        let (score, components) = if indices.len() >= cfg.min_features {
+            score_region(&tight, &indices)
+        } else {
+            (0.0, ScoreComponents::default())
+        };
 
         let pad = cfg.bbox_padding_px;
         let bbox_px = [
@@ -382,18 +407,7 @@ pub fn candidate_regions(
             accepted: indices.len() >= cfg.min_features && score >= cfg.min_score,
             feature_indices: indices,
             cluster_label: label as u32,
-            components: ScoreComponents {
-                expected_inner,
-                seen_inner,
-                in_front_inner,
-                frame_seen_rate,
-                llr_occlusion,
-                features_inner,
-                matched_inner,
-                frame_match_rate,
-                llr_match,
-                explained_share,
-            },
+            components,
         });
     }
     Ok(regions)
