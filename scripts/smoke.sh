@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
-# Smoke-run a (cross-built) mapdelta binary under qemu-user: usage smoke.sh BIN TARGET OUTDIR
+# Smoke-run a (cross-built) mapdelta binary under qemu-user: the main job (`mapdelta demo`:
+# build, verify and inspect the bundled map, then simulate a flight over it).
+# Usage: smoke.sh BIN TARGET OUTDIR
 set -euo pipefail
 bin=$1; target=$2; out=$3
 case "$target" in
@@ -8,3 +10,5 @@ case "$target" in
   *) run=() ;;
 esac
 "${run[@]}" "$bin" --version
+"${run[@]}" "$bin" demo --out "$out" --frames 3 | tee "$out/demo.log"
+grep -q '^precision=' "$out/demo.log"
