@@ -4,6 +4,7 @@
 use clap::{Parser, Subcommand};
 
 mod cmd_classify;
+mod cmd_demo;
 mod cmd_features;
 mod cmd_map;
 mod cmd_replay;
@@ -19,6 +20,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// The main job on bundled data: build, verify and inspect a map, then simulate flights over it.
+    Demo(cmd_demo::Args),
     /// Build, verify and inspect binary map files (.mdm).
     Map(cmd_map::Args),
     /// Extract SIFT features from images (COLMAP-compatible).
@@ -41,6 +44,7 @@ fn main() -> std::process::ExitCode {
         .init();
     let cli = Cli::parse();
     let result = match cli.command {
+        Command::Demo(args) => cmd_demo::run(args),
         Command::Map(args) => cmd_map::run(args),
         Command::Features(args) => cmd_features::run(args),
         Command::Classify(args) => cmd_classify::run(args),
