@@ -379,16 +379,13 @@ pub fn project_map<D: AsRef<[u8]>>(
     Ok(project_map_with_covariance(map, camera, cam_from_world, &cov, cfg)?.points)
 }
 
-/// Projects the map: frustum query on the map's index, then per point depth in
-/// `[near_m, far_m]`, pixel inside the image (with `margin_px`), viewpoint inside the point's
-/// viewing cone and distance range (with slack), and the search radius from `cov` (or fixed).
-pub fn project_map_with_covariance<D: AsRef<[u8]>>(
-    map: &Map<D>,
-    camera: &Camera,
+/// The checks every projection entry point makes before touching the map: a valid config, and a
+/// finite pose and covariance.
+fn validate_inputs(
     cam_from_world: &CamFromWorld,
     cov: &PoseCovariance,
     cfg: &ProjectionConfig,
-) -> Result<Projection, DetectError> {
+) -> Result<(), DetectError> {
     cfg.validate()?;
     if !(cam_from_world.translation.iter().all(|v| v.is_finite())
         && cam_from_world.rotation.coords.iter().all(|v| v.is_finite()))
@@ -402,6 +399,20 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
             what: "pose covariance",
         });
     }
+    Ok(())
+}
+
+/// Projects the map: frustum query on the map's index, then per point depth in
+/// `[near_m, far_m]`, pixel inside the image (with `margin_px`), viewpoint inside the point's
+/// viewing cone and distance range (with slack), and the search radius from `cov` (or fixed).
+pub fn project_map_with_covariance<D: AsRef<[u8]>>(
+    map: &Map<D>,
+    camera: &Camera,
+    cam_from_world: &CamFromWorld,
+    cov: &PoseCovariance,
+    cfg: &ProjectionConfig,
+) -> Result<Projection, DetectError> {
+    validate_inputs(cam_from_world, cov, cfg)?;
     let frustum = Frustum::new(camera, cam_from_world, cfg.near_m, cfg.far_m).map_err(|e| {
         DetectError::Frustum {
             message: e.to_string(),
@@ -495,19 +506,7 @@ pub fn reproject<D: AsRef<[u8]>>(
     cov: &PoseCovariance,
     cfg: &ProjectionConfig,
 ) -> Result<Projection, DetectError> {
-    cfg.validate()?;
-    if !(cam_from_world.translation.iter().all(|v| v.is_finite())
-        && cam_from_world.rotation.coords.iter().all(|v| v.is_finite()))
-    {
-        return Err(DetectError::NonFinite {
-            what: "camera pose",
-        });
-    }
-    if !cov.cov.iter().all(|v| v.is_finite()) {
-        return Err(DetectError::NonFinite {
-            what: "pose covariance",
-        });
-    }
+    validate_inputs(cam_from_world, cov, cfg)?;
     let positions = map.positions_enu_m();
     let r = cam_from_world.rotation_matrix();
     let r = r.matrix();
