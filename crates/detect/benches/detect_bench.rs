@@ -27,7 +27,7 @@ use std::time::Instant;
 use mapdelta_colmap::{read_model, Database, Reconstruction};
 use mapdelta_detect::distance::{best_two_with, distance_sq_with, Kernel};
 use mapdelta_detect::frame::{detect_frame, FrameConfig};
-use mapdelta_detect::matching::{directed_match, MatchConfig};
+use mapdelta_detect::matching::{directed_match, directed_match_reference, MatchConfig};
 use mapdelta_detect::projection::{
     project_map_with_covariance, reproject, PoseCovariance, PoseUncertainty, ProjectionConfig,
 };
@@ -493,6 +493,26 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
             &cfg.matching,
         )?)
     })?;
+    // The straightforward implementation on the same two passes: same result, and its time.
+    let (sub_ref, sub_ref_wall, sub_ref_cpu) = timed(reps, || {
+        Ok(directed_match_reference(
+            &proj.points,
+            s.map.descriptors(),
+            &sub,
+            &cfg.matching,
+        )?)
+    })?;
+    let (second_ref, match2_ref_wall, match2_ref_cpu) = timed(reps, || {
+        Ok(directed_match_reference(
+            &proj2.points,
+            s.map.descriptors(),
+            &s.features,
+            &cfg.matching,
+        )?)
+    })?;
+    if sub_ref != sub_matches || second_ref != second {
+        return Err(format!("{}: optimised matching differs from the reference", s.name).into());
+    }
     let (_, regions2_wall, regions2_cpu) = timed(reps, || {
         Ok(change_regions(
             &s.features,
@@ -509,6 +529,8 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         "reprojection": {"wall": reproj_wall, "cpu": reproj_cpu},
         "second_match": {"wall": match2_wall, "cpu": match2_cpu, "distances": second.stats.distances_computed},
         "regions": {"wall": regions2_wall, "cpu": regions2_cpu},
+        "first_match_subset_reference": {"wall": sub_ref_wall, "cpu": sub_ref_cpu, "equal": true},
+        "second_match_reference": {"wall": match2_ref_wall, "cpu": match2_ref_cpu, "equal": true},
     });
     let mut directed = vec![-1i32; s.features.len()];
     for m in &det.matches.matches {

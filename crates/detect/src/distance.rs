@@ -167,6 +167,51 @@ pub fn best_two_with(
     }
 }
 
+/// Squared distances from `query` to `descriptors[indices[k]]`, appended to `out` in the order
+/// of `indices` (fastest kernel). An index outside `descriptors` is skipped (nothing appended
+/// for it), never a panic.
+pub fn distances_sq_into(
+    query: &Descriptor,
+    descriptors: &[Descriptor],
+    indices: &[u32],
+    out: &mut Vec<u32>,
+) {
+    distances_sq_into_with(Kernel::best_available(), query, descriptors, indices, out);
+}
+
+/// [`distances_sq_into`] with a chosen kernel (falls back to scalar if the kernel cannot run
+/// here).
+#[allow(unsafe_code)]
+pub fn distances_sq_into_with(
+    kernel: Kernel,
+    query: &Descriptor,
+    descriptors: &[Descriptor],
+    indices: &[u32],
+    out: &mut Vec<u32>,
+) {
+    out.reserve(indices.len());
+    match kernel {
+        #[cfg(target_arch = "x86_64")]
+        Kernel::Avx2 if Kernel::best_available() == Kernel::Avx2 => {
+            // SAFETY: AVX2 support was verified at run time by `best_available`.
+            unsafe { x86::distances_avx2(query, descriptors, indices, out) }
+        }
+        #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
+        Kernel::Neon => out.extend(
+            indices
+                .iter()
+                .filter_map(|&i| descriptors.get(i as usize))
+                .map(|d| neon::distance_sq_neon(query, d)),
+        ),
+        _ => out.extend(
+            indices
+                .iter()
+                .filter_map(|&i| descriptors.get(i as usize))
+                .map(|d| distance_sq_scalar(query, d)),
+        ),
+    }
+}
+
 #[inline(always)]
 fn best_two_generic(
     query: &Descriptor,
@@ -227,6 +272,46 @@ mod x86 {
         let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b10_11_00_01>(s));
         // The total is at most 8_323_200 < 2^31, so the sign bit is never set.
         _mm_cvtsi128_si32(s) as u32
+    }
+
+    /// Distances with the query held in registers across candidates, appended to `out`.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2.
+    #[allow(unsafe_code)]
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn distances_avx2(
+        query: &Descriptor,
+        descriptors: &[Descriptor],
+        indices: &[u32],
+        out: &mut Vec<u32>,
+    ) {
+        // SAFETY: each load reads 32 bytes at offsets 0, 32, 64, 96 of a 128-byte array.
+        let q = unsafe {
+            [
+                _mm256_loadu_si256(query.as_ptr().cast::<__m256i>()),
+                _mm256_loadu_si256(query.as_ptr().add(32).cast::<__m256i>()),
+                _mm256_loadu_si256(query.as_ptr().add(64).cast::<__m256i>()),
+                _mm256_loadu_si256(query.as_ptr().add(96).cast::<__m256i>()),
+            ]
+        };
+        let zero = _mm256_setzero_si256();
+        for &i in indices {
+            let Some(d) = descriptors.get(i as usize) else {
+                continue;
+            };
+            let mut acc = _mm256_setzero_si256();
+            for (k, &qk) in q.iter().enumerate() {
+                // SAFETY: `k < 4`, so the 32-byte load at `32 k` stays inside the 128-byte array.
+                let vd = unsafe { _mm256_loadu_si256(d.as_ptr().add(32 * k).cast::<__m256i>()) };
+                let diff = _mm256_sub_epi8(_mm256_max_epu8(qk, vd), _mm256_min_epu8(qk, vd));
+                let lo = _mm256_unpacklo_epi8(diff, zero);
+                let hi = _mm256_unpackhi_epi8(diff, zero);
+                acc = _mm256_add_epi32(acc, _mm256_madd_epi16(lo, lo));
+                acc = _mm256_add_epi32(acc, _mm256_madd_epi16(hi, hi));
+            }
+            out.push(hsum_epi32(acc));
+        }
     }
 
     /// Best two with the query held in registers across candidates.
@@ -416,6 +501,29 @@ mod tests {
                         assert_eq!(got.second_distance_sq, second, "{k:?}");
                     }
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn distances_into_equal_scalar_on_every_kernel() {
+        let mut rng = SplitMix(23);
+        let descriptors: Vec<Descriptor> = (0..200).map(|_| rng.descriptor()).collect();
+        for trial in 0..40 {
+            let query = rng.descriptor();
+            let n = (trial * 5) % 37;
+            // Some indices out of range: skipped.
+            let indices: Vec<u32> = (0..n).map(|_| (rng.next() % 230) as u32).collect();
+            let want: Vec<u32> = indices
+                .iter()
+                .filter_map(|&i| descriptors.get(i as usize))
+                .map(|d| reference_f64(&query, d))
+                .collect();
+            for k in Kernel::available() {
+                let mut got = vec![7u32];
+                distances_sq_into_with(k, &query, &descriptors, &indices, &mut got);
+                assert_eq!(got[0], 7, "appends");
+                assert_eq!(&got[1..], &want[..], "{k:?}");
             }
         }
     }

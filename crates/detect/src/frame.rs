@@ -9,7 +9,7 @@ use nalgebra::{Vector2, Vector3};
 
 use crate::error::DetectError;
 use crate::features::FrameFeatures;
-use crate::matching::{directed_match, MatchConfig, MatchResult};
+use crate::matching::{MatchConfig, MatchResult, Matcher};
 use crate::projection::{
     project_map_with_covariance, reproject, PoseCovariance, PoseUncertainty, Projection,
     ProjectionConfig, RadiusMode,
@@ -163,6 +163,8 @@ pub fn detect_frame<D: AsRef<[u8]>>(
     }
     let start = Instant::now();
     let mut timings = StageTimings::default();
+    // One matcher for every pass of the frame: its scratch space is allocated once.
+    let mut matcher = Matcher::new();
 
     let t = Instant::now();
     let cov = PoseCovariance::from_uncertainty(uncertainty, &reported.rotation_matrix())?;
@@ -192,7 +194,7 @@ pub fn detect_frame<D: AsRef<[u8]>>(
         } else {
             (std::borrow::Cow::Borrowed(features), None)
         };
-    let mut matches = directed_match(
+    let mut matches = matcher.run(
         &projection.points,
         map.descriptors(),
         &first_features,
@@ -228,7 +230,7 @@ pub fn detect_frame<D: AsRef<[u8]>>(
                 ..cfg.projection.clone()
             };
             projection = reproject(&projection, map, camera, &r.pose, &scaled, &second_cfg)?;
-            matches = directed_match(
+            matches = matcher.run(
                 &projection.points,
                 map.descriptors(),
                 features,
@@ -243,7 +245,7 @@ pub fn detect_frame<D: AsRef<[u8]>>(
     if first_index.is_some() && !second_pass {
         // Refinement failed: the final result must cover every feature.
         let t = Instant::now();
-        matches = directed_match(
+        matches = matcher.run(
             &projection.points,
             map.descriptors(),
             features,

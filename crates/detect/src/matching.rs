@@ -16,7 +16,7 @@
 //!    the smallest distance wins (ties: the lower feature index); the others are unmatched
 //!    with reason [`UnmatchedReason::LostConflict`].
 
-use crate::distance::{best_two, Descriptor};
+use crate::distance::{best_two, distances_sq_into, Descriptor};
 use crate::error::DetectError;
 use crate::features::FrameFeatures;
 use crate::projection::ProjectedPoint;
@@ -167,17 +167,22 @@ pub struct MatchResult {
 
 /// Grid of projected points, bucketed by the cell of their centre.
 ///
-/// Cache layout: the points are renumbered ("local" index) in row-major order of the cell
-/// holding their centre, and their positions, radii and indices are stored contiguously in that
-/// order (structure of arrays), so a cell's points are one contiguous range and the points of
-/// a row of cells are one range too. Each cell records the largest radius among its points: a
-/// feature visits only the cells whose rectangle lies within that radius of it, and tests
-/// their points with the exact circle. Features are visited in cell order as well, so
-/// consecutive features look at the same, already cached, neighbourhood. Building is O(n)
-/// (one counting sort), whatever the radii.
+/// Both implementations share its geometry (bounds, cell size, the largest radius per cell and
+/// the exact cell tests), so they consider exactly the same (feature, point) pairs.
+///
+/// Cache layout of the reference path: the points are renumbered ("local" index) in row-major
+/// order of the cell holding their centre, and their positions, radii and indices are stored
+/// contiguously in that order (structure of arrays), so a cell's points are one contiguous range
+/// and the points of a row of cells are one range too. Each cell records the largest radius
+/// among its points: a feature visits only the cells whose rectangle lies within that radius of
+/// it, and tests their points with the exact circle. Building is O(n) (one counting sort),
+/// whatever the radii.
 struct Grid {
     x0: f32,
     y0: f32,
+    /// Largest point coordinates (the bounds are `[x0, x1] x [y0, y1]`).
+    x1: f32,
+    y1: f32,
     cell: f32,
     inv_cell: f32,
     cols: usize,
@@ -196,8 +201,7 @@ struct Grid {
     r2w: Vec<f32>,
     pidx: Vec<u32>,
     /// Per local index: the point's descriptor, copied so a neighbourhood's descriptors are
-    /// contiguous in memory (copying reads the map sequentially; without it every candidate
-    /// was a cache miss into the Morton-ordered map).
+    /// contiguous in memory.
     desc: Vec<Descriptor>,
     /// Per local index: the row of its descriptor in the slice candidates are compared
     /// against (`desc` if gathered, else the caller's map descriptors).
@@ -247,14 +251,31 @@ fn counting_sort(keys: &[(u32, usize)], n_keys: usize) -> Vec<u32> {
     out
 }
 
+/// Cell size and counts of a grid over `[x_min, x_max] x [y_min, y_max]` (non-empty bounds):
+/// `(cell, cols, rows)`, at least `cell_size_px` and at most [`MAX_GRID_CELLS`] cells.
+fn grid_dims(
+    x_min: f32,
+    y_min: f32,
+    x_max: f32,
+    y_max: f32,
+    cell_size_px: f32,
+) -> (f32, usize, usize) {
+    let area = (x_max - x_min).max(1.0) * (y_max - y_min).max(1.0);
+    let cell = cell_size_px.max((area / MAX_GRID_CELLS).sqrt());
+    let inv_cell = 1.0 / cell;
+    let cols = (((x_max - x_min) * inv_cell).floor() as usize + 1).max(1);
+    let rows = (((y_max - y_min) * inv_cell).floor() as usize + 1).max(1);
+    (cell, cols, rows)
+}
+
 impl Grid {
-    fn build(
+    /// The grid's geometry only: bounds, cell size, the largest radius overall and per cell
+    /// (no per-point arrays). Points with a NaN radius are left out.
+    fn shape(
         projected: &[ProjectedPoint],
         radii: &[f32],
-        map_descriptors: &[Descriptor],
         cell_size_px: f32,
         ratio_radius_px: f32,
-        n_features: usize,
     ) -> Grid {
         let mut x_min = f32::INFINITY;
         let mut y_min = f32::INFINITY;
@@ -274,6 +295,8 @@ impl Grid {
         let mut grid = Grid {
             x0: 0.0,
             y0: 0.0,
+            x1: 0.0,
+            y1: 0.0,
             cell: 1.0,
             inv_cell: 1.0,
             cols: 0,
@@ -293,16 +316,43 @@ impl Grid {
         if x_min > x_max || y_min > y_max {
             return grid;
         }
-        let area = (x_max - x_min).max(1.0) * (y_max - y_min).max(1.0);
-        let cell = cell_size_px.max((area / MAX_GRID_CELLS).sqrt());
+        let (cell, cols, rows) = grid_dims(x_min, y_min, x_max, y_max, cell_size_px);
         grid.x0 = x_min;
         grid.y0 = y_min;
+        grid.x1 = x_max;
+        grid.y1 = y_max;
         grid.cell = cell;
         grid.inv_cell = 1.0 / cell;
-        grid.cols = (((x_max - x_min) * grid.inv_cell).floor() as usize + 1).max(1);
-        grid.rows = (((y_max - y_min) * grid.inv_cell).floor() as usize + 1).max(1);
-        let n_cells = grid.cols * grid.rows;
+        grid.cols = cols;
+        grid.rows = rows;
+        grid.cell_max_radius = vec![-1.0; cols * rows];
+        for (p, &r) in projected.iter().zip(radii) {
+            if r.is_nan() {
+                continue;
+            }
+            let c = grid.cell_of(p.pixel_px[0], p.pixel_px[1]);
+            if let Some(m) = grid.cell_max_radius.get_mut(c) {
+                *m = m.max(r.max(ratio_radius_px));
+            }
+        }
+        grid
+    }
 
+    /// The reference path's grid: [`Grid::shape`] plus the points in cell order, and their
+    /// descriptors gathered into that order when they are used often enough.
+    fn build(
+        projected: &[ProjectedPoint],
+        radii: &[f32],
+        map_descriptors: &[Descriptor],
+        cell_size_px: f32,
+        ratio_radius_px: f32,
+        n_features: usize,
+    ) -> Grid {
+        let mut grid = Grid::shape(projected, radii, cell_size_px, ratio_radius_px);
+        if grid.cols == 0 {
+            return grid;
+        }
+        let n_cells = grid.cols * grid.rows;
         let keyed: Vec<(u32, usize)> = projected
             .iter()
             .zip(radii)
@@ -318,15 +368,13 @@ impl Grid {
         grid.r2w.reserve_exact(n);
         grid.pidx.reserve_exact(n);
         let mut counts = vec![0u32; n_cells + 1];
-        grid.cell_max_radius = vec![-1.0; n_cells];
         for &pi in &order {
             let (Some(p), Some(&r)) = (projected.get(pi as usize), radii.get(pi as usize)) else {
                 continue;
             };
             let c = grid.cell_of(p.pixel_px[0], p.pixel_px[1]);
-            if let (Some(k), Some(m)) = (counts.get_mut(c + 1), grid.cell_max_radius.get_mut(c)) {
+            if let Some(k) = counts.get_mut(c + 1) {
                 *k += 1;
-                *m = m.max(r.max(ratio_radius_px));
             }
             grid.xs.push(p.pixel_px[0]);
             grid.ys.push(p.pixel_px[1]);
@@ -342,11 +390,12 @@ impl Grid {
         // Gather the descriptors into local order only when each is expected to be compared
         // several times (the copy costs ~2 passes over 128 bytes per point): expected uses per
         // point = features x mean ratio-circle area / grid area.
+        let max_radius = grid.max_radius;
         let n_pts = grid.xs.len().max(1) as f64;
         let mean_area =
             grid.r2w.iter().map(|&v| f64::from(v)).sum::<f64>() * std::f64::consts::PI / n_pts;
-        let grid_area = f64::from(x_max - x_min + 2.0 * max_radius).max(1.0)
-            * f64::from(y_max - y_min + 2.0 * max_radius).max(1.0);
+        let grid_area = f64::from(grid.x1 - grid.x0 + 2.0 * max_radius).max(1.0)
+            * f64::from(grid.y1 - grid.y0 + 2.0 * max_radius).max(1.0);
         let uses_per_point = n_features as f64 * mean_area / grid_area;
         if uses_per_point < GATHER_MIN_USES {
             grid.didx = grid
@@ -393,11 +442,13 @@ impl Grid {
         Some(self.cell_of(x, y))
     }
 
-    /// Calls `f(local range)` for every run of consecutive cells that may hold a point whose
-    /// circle contains (x, y).
-    fn for_each_candidate_range(&self, x: f32, y: f32, mut f: impl FnMut(usize, usize)) {
+    /// The cells a feature at (x, y) looks at, `(cx0, cx1, cy0, cy1)` inclusive: those within
+    /// the largest radius of it, clamped into the grid; `None` if there are none (or the
+    /// position is not finite).
+    #[inline]
+    fn cell_range(&self, x: f32, y: f32) -> Option<(usize, usize, usize, usize)> {
         if !(x.is_finite() && y.is_finite()) || self.cols == 0 {
-            return;
+            return None;
         }
         let r = self.max_radius;
         let lo_x = floor_f32((x - r - self.x0) * self.inv_cell);
@@ -406,23 +457,40 @@ impl Grid {
         let hi_y = floor_f32((y + r - self.y0) * self.inv_cell);
         let (cols, rows) = (self.cols as f32, self.rows as f32);
         if hi_x < 0.0 || hi_y < 0.0 || lo_x >= cols || lo_y >= rows {
-            return;
+            return None;
         }
         let cx0 = lo_x.max(0.0) as usize;
         let cx1 = (hi_x.min(cols - 1.0)) as usize;
         let cy0 = lo_y.max(0.0) as usize;
         let cy1 = (hi_y.min(rows - 1.0)) as usize;
+        Some((cx0, cx1, cy0, cy1))
+    }
+
+    /// Whether cell (cx, cy) may hold a point whose ratio circle contains (x, y): the cell's
+    /// rectangle lies within its largest radius of (x, y). Inclusive, with a little slack for
+    /// rounding: the exact circle test follows.
+    #[inline]
+    fn reaches(&self, cx: usize, cy: usize, x: f32, y: f32) -> bool {
+        let c = cy * self.cols + cx;
+        let y_lo = self.y0 + cy as f32 * self.cell;
+        let ddy = (y_lo - y).max(0.0).max(y - (y_lo + self.cell));
+        let m = self.cell_max_radius.get(c).copied().unwrap_or(-1.0);
+        let x_lo = self.x0 + cx as f32 * self.cell;
+        let ddx = (x_lo - x).max(0.0).max(x - (x_lo + self.cell));
+        m >= 0.0 && ddx * ddx + ddy * ddy <= m * m * 1.0001 + 1e-3
+    }
+
+    /// Calls `f(local range)` for every run of consecutive cells that may hold a point whose
+    /// circle contains (x, y).
+    fn for_each_candidate_range(&self, x: f32, y: f32, mut f: impl FnMut(usize, usize)) {
+        let Some((cx0, cx1, cy0, cy1)) = self.cell_range(x, y) else {
+            return;
+        };
         for cy in cy0..=cy1 {
-            let y_lo = self.y0 + cy as f32 * self.cell;
-            let ddy = (y_lo - y).max(0.0).max(y - (y_lo + self.cell));
             let mut run: Option<(usize, usize)> = None;
             for cx in cx0..=cx1 {
                 let c = cy * self.cols + cx;
-                let m = self.cell_max_radius.get(c).copied().unwrap_or(-1.0);
-                let x_lo = self.x0 + cx as f32 * self.cell;
-                let ddx = (x_lo - x).max(0.0).max(x - (x_lo + self.cell));
-                // Inclusive, with a little slack for rounding: the exact test follows.
-                let reach = m >= 0.0 && ddx * ddx + ddy * ddy <= m * m * 1.0001 + 1e-3;
+                let reach = self.reaches(cx, cy, x, y);
                 let (a, b) = (
                     self.starts.get(c).copied().unwrap_or(0) as usize,
                     self.starts.get(c + 1).copied().unwrap_or(0) as usize,
@@ -455,19 +523,15 @@ fn effective_radius(p: &ProjectedPoint, max_radius_px: f32) -> f32 {
     }
 }
 
-/// Matches frame features against projected map points by directed search.
-///
-/// `map_descriptors` is indexed by `ProjectedPoint::map_index` (normally `Map::descriptors()`).
-/// Errors: invalid config, features not index-aligned, a map index out of range, or two
-/// projected points naming the same map point. Projected points with a non-finite pixel or
-/// radius are never matched (they end up in `unseen_points`); features with a non-finite
-/// position are unmatched with [`UnmatchedReason::NoCandidate`].
-pub fn directed_match(
+/// The checks both implementations make before matching: config, features, counts, and that
+/// every projected point names a distinct, existing map point. `seen` is scratch space.
+fn validate_inputs(
     projected: &[ProjectedPoint],
     map_descriptors: &[Descriptor],
     features: &FrameFeatures,
     cfg: &MatchConfig,
-) -> Result<MatchResult, DetectError> {
+    seen: &mut Vec<u64>,
+) -> Result<(), DetectError> {
     cfg.validate()?;
     features.validate()?;
     if u32::try_from(projected.len()).is_err() {
@@ -477,18 +541,20 @@ pub fn directed_match(
         });
     }
     // Validate map indices and their uniqueness (one bit per map point).
-    let mut seen = vec![0u64; map_descriptors.len().div_ceil(64)];
-    let mut first_of = |idx: u32, pi: usize| -> Result<(), DetectError> {
+    seen.clear();
+    seen.resize(map_descriptors.len().div_ceil(64), 0);
+    for (pi, p) in projected.iter().enumerate() {
+        let idx = p.map_index;
         let i = idx as usize;
-        if i >= map_descriptors.len() {
+        let (w, b) = (i / 64, 1u64 << (i % 64));
+        let Some(word) = seen.get_mut(w).filter(|_| i < map_descriptors.len()) else {
             return Err(DetectError::MapIndexOutOfRange {
                 projected_index: pi,
                 map_index: idx,
                 map_len: map_descriptors.len(),
             });
-        }
-        let (w, b) = (i / 64, 1u64 << (i % 64));
-        if seen[w] & b != 0 {
+        };
+        if *word & b != 0 {
             let first = projected
                 .iter()
                 .position(|p| p.map_index == idx)
@@ -499,13 +565,120 @@ pub fn directed_match(
                 second: pi,
             });
         }
-        seen[w] |= b;
-        Ok(())
-    };
-    for (pi, p) in projected.iter().enumerate() {
-        first_of(p.map_index, pi)?;
+        *word |= b;
     }
+    Ok(())
+}
 
+/// Per feature: `Ok((projected index, distance, single candidate))` or why it failed.
+type Verdict = Result<(u32, u32, bool), UnmatchedReason>;
+
+/// The acceptance tests of one feature, from its best candidate inside its own circle
+/// (`best_d`, at projected index `pi`), the best other distance of the neighbourhood
+/// (`other_d`) and the number of candidates.
+fn verdict(cfg: &MatchConfig, pi: u32, best_d: u32, other_d: u32, candidates: u32) -> Verdict {
+    let ratio_sq = f64::from(cfg.ratio) * f64::from(cfg.ratio);
+    let single = candidates == 1;
+    let limit = if single {
+        cfg.max_distance_sq_single.min(cfg.max_distance_sq)
+    } else {
+        cfg.max_distance_sq
+    };
+    if best_d > limit {
+        Err(UnmatchedReason::DistanceTooLarge)
+    } else if !single && (f64::from(best_d) >= ratio_sq * f64::from(other_d)) {
+        Err(UnmatchedReason::Ambiguous)
+    } else {
+        Ok((pi, best_d, single))
+    }
+}
+
+/// Conflicts (per projected point, the (distance, feature) minimum owns it) and the result
+/// lists. `owner` is scratch space.
+fn finish(
+    projected: &[ProjectedPoint],
+    candidate: &[Verdict],
+    mut stats: MatchStats,
+    owner: &mut Vec<(u32, u32)>,
+) -> MatchResult {
+    owner.clear();
+    owner.resize(projected.len(), (u32::MAX, u32::MAX));
+    for (fi, c) in candidate.iter().enumerate() {
+        if let Ok((pi, d, _)) = *c {
+            if let Some(o) = owner.get_mut(pi as usize) {
+                if (d, fi as u32) < *o {
+                    *o = (d, fi as u32);
+                }
+            }
+        }
+    }
+    let mut result = MatchResult::default();
+    for (fi, c) in candidate.iter().enumerate() {
+        let fi = fi as u32;
+        match *c {
+            Ok((pi, d, single)) => {
+                let owned = owner.get(pi as usize).is_some_and(|o| o.1 == fi);
+                if owned {
+                    if single {
+                        stats.single_candidate_matches += 1;
+                    }
+                    result.matches.push(Match {
+                        feature_index: fi,
+                        map_index: projected.get(pi as usize).map_or(u32::MAX, |p| p.map_index),
+                        projected_index: pi,
+                        distance_sq: d,
+                    });
+                } else {
+                    result.unmatched_features.push(fi);
+                    result.unmatched_reasons.push(UnmatchedReason::LostConflict);
+                }
+            }
+            Err(reason) => {
+                result.unmatched_features.push(fi);
+                result.unmatched_reasons.push(reason);
+            }
+        }
+    }
+    result.unseen_points = owner
+        .iter()
+        .enumerate()
+        .filter(|(_, o)| o.1 == u32::MAX)
+        .map(|(pi, _)| pi as u32)
+        .collect();
+    result.stats = stats;
+    result
+}
+
+/// Matches frame features against projected map points by directed search.
+///
+/// `map_descriptors` is indexed by `ProjectedPoint::map_index` (normally `Map::descriptors()`).
+/// Errors: invalid config, features not index-aligned, a map index out of range, or two
+/// projected points naming the same map point. Projected points with a non-finite pixel or
+/// radius are never matched (they end up in `unseen_points`); features with a non-finite
+/// position are unmatched with [`UnmatchedReason::NoCandidate`].
+///
+/// This allocates its scratch space on every call; [`Matcher::run`] reuses it across calls
+/// (same result).
+pub fn directed_match(
+    projected: &[ProjectedPoint],
+    map_descriptors: &[Descriptor],
+    features: &FrameFeatures,
+    cfg: &MatchConfig,
+) -> Result<MatchResult, DetectError> {
+    Matcher::new().run(projected, map_descriptors, features, cfg)
+}
+
+/// The straightforward implementation of [`directed_match`] (feature by feature, each feature
+/// gathering its candidates from the point grid, then [`best_two`]). Slower on large maps; kept
+/// as the reference the optimised [`Matcher`] is tested against (the results are identical,
+/// `MatchStats` included).
+pub fn directed_match_reference(
+    projected: &[ProjectedPoint],
+    map_descriptors: &[Descriptor],
+    features: &FrameFeatures,
+    cfg: &MatchConfig,
+) -> Result<MatchResult, DetectError> {
+    validate_inputs(projected, map_descriptors, features, cfg, &mut Vec::new())?;
     let radii: Vec<f32> = projected
         .iter()
         .map(|p| effective_radius(p, cfg.max_radius_px))
@@ -529,10 +702,7 @@ pub fn directed_match(
         ..MatchStats::default()
     };
 
-    let ratio_sq = f64::from(cfg.ratio) * f64::from(cfg.ratio);
-    // Per feature: Ok((projected index, distance, single candidate)) or the reason it failed.
-    let mut candidate: Vec<Result<(u32, u32, bool), UnmatchedReason>> =
-        vec![Err(UnmatchedReason::NoCandidate); features.len()];
+    let mut candidate: Vec<Verdict> = vec![Err(UnmatchedReason::NoCandidate); features.len()];
     // Visit features in cell order (cache reuse of the neighbourhood's descriptors).
     let keyed: Vec<(u32, usize)> = features
         .keypoints
@@ -605,75 +775,378 @@ pub fn directed_match(
             }
             (best.0, best.1, b2.best_distance_sq)
         };
-        let single = b2.candidates == 1;
-        let limit = if single {
-            cfg.max_distance_sq_single.min(cfg.max_distance_sq)
-        } else {
-            cfg.max_distance_sq
-        };
-        let verdict = if best_d > limit {
-            Err(UnmatchedReason::DistanceTooLarge)
-        } else if !single && (f64::from(best_d) >= ratio_sq * f64::from(other_d)) {
-            Err(UnmatchedReason::Ambiguous)
-        } else {
-            let pi = local_idx
-                .get(best_pos)
-                .and_then(|&l| grid.pidx.get(l as usize))
-                .copied()
-                .unwrap_or(u32::MAX);
-            Ok((pi, best_d, single))
-        };
+        let pi = local_idx
+            .get(best_pos)
+            .and_then(|&l| grid.pidx.get(l as usize))
+            .copied()
+            .unwrap_or(u32::MAX);
         if let Some(slot) = candidate.get_mut(fi as usize) {
-            *slot = verdict;
+            *slot = verdict(cfg, pi, best_d, other_d, b2.candidates);
+        }
+    }
+    Ok(finish(projected, &candidate, stats, &mut Vec::new()))
+}
+
+/// Running best-two state of one feature in [`Matcher::run`]. Candidates are ranked by
+/// `(distance, key)` with `key = (cell << 32) | projected index`, the order in which the
+/// reference visits them, so ties resolve exactly as there.
+#[derive(Debug, Clone, Copy)]
+struct FeatureState {
+    /// Key of the best candidate (`u64::MAX`: none).
+    best_key: u64,
+    /// Key of the best candidate inside its own circle (`u64::MAX`: none).
+    inside_key: u64,
+    best_d: u32,
+    second_d: u32,
+    inside_d: u32,
+    candidates: u32,
+}
+
+impl FeatureState {
+    const EMPTY: FeatureState = FeatureState {
+        best_key: u64::MAX,
+        inside_key: u64::MAX,
+        best_d: u32::MAX,
+        second_d: u32::MAX,
+        inside_d: u32::MAX,
+        candidates: 0,
+    };
+
+    #[inline]
+    fn push(&mut self, key: u64, d: u32, own: bool) {
+        self.candidates += 1;
+        if (d, key) < (self.best_d, self.best_key) {
+            self.second_d = self.best_d;
+            self.best_d = d;
+            self.best_key = key;
+        } else if d < self.second_d {
+            self.second_d = d;
+        }
+        if own && (d, key) < (self.inside_d, self.inside_key) {
+            self.inside_d = d;
+            self.inside_key = key;
+        }
+    }
+}
+
+/// Directed-search matcher with reusable scratch space; gives exactly the result of
+/// [`directed_match_reference`], faster on large maps.
+///
+/// It turns the loop around: instead of each feature fetching the descriptors of the map
+/// points around it (a cache miss per candidate into a multi-megabyte descriptor table), it
+/// walks the projected points in their own order, which reads the map's descriptors
+/// sequentially, and compares each point with the frame features inside its ratio circle
+/// (found in a small grid of features, whose descriptors are gathered once into that grid's
+/// order). Each feature keeps a running best-two state ranked by `(distance, reference visiting
+/// order)`, so ties, ratio tests and the statistics come out exactly as in the reference. A
+/// (feature, point) pair is a candidate under precisely the reference's conditions (the same
+/// cell tests on the same point grid, then the exact circle).
+#[derive(Debug, Default)]
+pub struct Matcher {
+    seen: Vec<u64>,
+    radii: Vec<f32>,
+    /// Feature grid: per cell, the range of slots (`f_starts[c]..f_starts[c + 1]`).
+    f_starts: Vec<u32>,
+    /// Per slot (features in feature-grid cell order): position, index, descriptor, the point
+    /// grid cells it looks at (`[cx0, cx1, cy0, cy1]`), running state.
+    f_x: Vec<f32>,
+    f_y: Vec<f32>,
+    f_index: Vec<u32>,
+    f_desc: Vec<Descriptor>,
+    f_range: Vec<[u32; 4]>,
+    f_state: Vec<FeatureState>,
+    keyed: Vec<(u32, u32)>,
+    f_next: Vec<u32>,
+    fgeom: FeatureGeom,
+    cand_slot: Vec<u32>,
+    cand_own: Vec<bool>,
+    dists: Vec<u32>,
+    candidate: Vec<Verdict>,
+    owner: Vec<(u32, u32)>,
+}
+
+impl Matcher {
+    /// A matcher with empty scratch space (it grows to the largest frame seen).
+    pub fn new() -> Matcher {
+        Matcher::default()
+    }
+
+    /// Same as [`directed_match`], reusing this matcher's buffers.
+    pub fn run(
+        &mut self,
+        projected: &[ProjectedPoint],
+        map_descriptors: &[Descriptor],
+        features: &FrameFeatures,
+        cfg: &MatchConfig,
+    ) -> Result<MatchResult, DetectError> {
+        validate_inputs(projected, map_descriptors, features, cfg, &mut self.seen)?;
+        self.radii.clear();
+        self.radii.extend(
+            projected
+                .iter()
+                .map(|p| effective_radius(p, cfg.max_radius_px)),
+        );
+        let grid = Grid::shape(
+            projected,
+            &self.radii,
+            cfg.cell_size_px,
+            cfg.ratio_radius_px,
+        );
+        let mut stats = MatchStats {
+            points_bucketed: self.radii.iter().filter(|r| !r.is_nan()).count() as u32,
+            grid_cells: (grid.cols * grid.rows) as u32,
+            ..MatchStats::default()
+        };
+        self.candidate.clear();
+        self.candidate
+            .resize(features.len(), Err(UnmatchedReason::NoCandidate));
+        if grid.cols > 0 {
+            self.bucket_features(&grid, features, cfg.cell_size_px);
+            self.scan_points(&grid, projected, map_descriptors, cfg);
+            for (k, st) in self.f_state.iter().enumerate() {
+                if st.inside_key == u64::MAX {
+                    // No candidate inside its own circle: NoCandidate, no distance counted.
+                    continue;
+                }
+                stats.distances_computed += u64::from(st.candidates);
+                let (key, best_d, other_d) = if st.inside_key == st.best_key {
+                    (st.best_key, st.best_d, st.second_d)
+                } else {
+                    (st.inside_key, st.inside_d, st.best_d)
+                };
+                let pi = (key & 0xFFFF_FFFF) as u32;
+                let fi = self.f_index.get(k).copied().unwrap_or(u32::MAX);
+                if let Some(slot) = self.candidate.get_mut(fi as usize) {
+                    *slot = verdict(cfg, pi, best_d, other_d, st.candidates);
+                }
+            }
+        }
+        Ok(finish(projected, &self.candidate, stats, &mut self.owner))
+    }
+
+    /// Puts the features that can have a candidate (finite, with point-grid cells in reach)
+    /// into the feature grid: positions, indices, descriptors, cell ranges, fresh states.
+    /// The feature grid's geometry goes to `self.fgeom`.
+    fn bucket_features(&mut self, grid: &Grid, features: &FrameFeatures, cell_size_px: f32) {
+        self.keyed.clear();
+        let mut x_min = f32::INFINITY;
+        let mut y_min = f32::INFINITY;
+        let mut x_max = f32::NEG_INFINITY;
+        let mut y_max = f32::NEG_INFINITY;
+        for (fi, kp) in features.keypoints.iter().enumerate() {
+            if grid.cell_range(kp.x_px, kp.y_px).is_some() {
+                x_min = x_min.min(kp.x_px);
+                y_min = y_min.min(kp.y_px);
+                x_max = x_max.max(kp.x_px);
+                y_max = y_max.max(kp.y_px);
+                self.keyed.push((fi as u32, 0));
+            }
+        }
+        let n = self.keyed.len();
+        self.f_starts.clear();
+        self.f_x.clear();
+        self.f_y.clear();
+        self.f_index.clear();
+        self.f_desc.clear();
+        self.f_range.clear();
+        self.f_state.clear();
+        self.fgeom = FeatureGeom::EMPTY;
+        if n == 0 {
+            self.f_starts.push(0);
+            return;
+        }
+        let (cell, cols, rows) = grid_dims(x_min, y_min, x_max, y_max, cell_size_px);
+        let geom = FeatureGeom {
+            x0: x_min,
+            y0: y_min,
+            inv_cell: 1.0 / cell,
+            cols,
+            rows,
+        };
+        self.fgeom = geom;
+        let n_cells = cols * rows;
+        self.f_starts.resize(n_cells + 1, 0);
+        for (fi, c) in self.keyed.iter_mut() {
+            let Some(kp) = features.keypoints.get(*fi as usize) else {
+                continue;
+            };
+            let cell = geom.cell_of(kp.x_px, kp.y_px);
+            *c = cell as u32;
+            if let Some(s) = self.f_starts.get_mut(cell + 1) {
+                *s += 1;
+            }
+        }
+        for i in 1..self.f_starts.len() {
+            self.f_starts[i] += self.f_starts[i - 1];
+        }
+        self.f_x.resize(n, 0.0);
+        self.f_y.resize(n, 0.0);
+        self.f_index.resize(n, u32::MAX);
+        self.f_desc.resize(n, [0u8; 128]);
+        self.f_range.resize(n, [1, 0, 1, 0]);
+        self.f_state.resize(n, FeatureState::EMPTY);
+        // Scatter, using the next free slot per cell (the starts shifted by one cell).
+        self.f_next.clear();
+        self.f_next
+            .extend_from_slice(self.f_starts.get(..n_cells).unwrap_or(&[]));
+        for &(fi, c) in &self.keyed {
+            let (Some(kp), Some(desc), Some(slot)) = (
+                features.keypoints.get(fi as usize),
+                features.descriptors.get(fi as usize),
+                self.f_next.get_mut(c as usize),
+            ) else {
+                continue;
+            };
+            let s = *slot as usize;
+            *slot += 1;
+            let Some((cx0, cx1, cy0, cy1)) = grid.cell_range(kp.x_px, kp.y_px) else {
+                continue;
+            };
+            if let (Some(x), Some(y), Some(i), Some(d), Some(r)) = (
+                self.f_x.get_mut(s),
+                self.f_y.get_mut(s),
+                self.f_index.get_mut(s),
+                self.f_desc.get_mut(s),
+                self.f_range.get_mut(s),
+            ) {
+                *x = kp.x_px;
+                *y = kp.y_px;
+                *i = fi;
+                *d = *desc;
+                *r = [cx0 as u32, cx1 as u32, cy0 as u32, cy1 as u32];
+            }
         }
     }
 
-    // Conflicts: per projected point, the (distance, feature) minimum owns it.
-    let mut owner = vec![(u32::MAX, u32::MAX); projected.len()];
-    for (fi, c) in candidate.iter().enumerate() {
-        if let Ok((pi, d, _)) = *c {
-            if let Some(o) = owner.get_mut(pi as usize) {
-                if (d, fi as u32) < *o {
-                    *o = (d, fi as u32);
-                }
-            }
+    /// Walks the projected points in order and folds every (feature, point) candidate pair
+    /// into the features' states.
+    fn scan_points(
+        &mut self,
+        grid: &Grid,
+        projected: &[ProjectedPoint],
+        map_descriptors: &[Descriptor],
+        cfg: &MatchConfig,
+    ) {
+        let fg = self.fgeom;
+        if fg.cols == 0 {
+            return;
         }
-    }
-    let mut result = MatchResult::default();
-    for (fi, c) in candidate.iter().enumerate() {
-        let fi = fi as u32;
-        match *c {
-            Ok((pi, d, single)) => {
-                let owned = owner.get(pi as usize).is_some_and(|o| o.1 == fi);
-                if owned {
-                    if single {
-                        stats.single_candidate_matches += 1;
+        for (pi, (p, &r)) in projected.iter().zip(&self.radii).enumerate() {
+            if r.is_nan() {
+                continue;
+            }
+            let (px, py) = (p.pixel_px[0], p.pixel_px[1]);
+            let rw = r.max(cfg.ratio_radius_px);
+            let (rw2, rr) = (rw * rw, r * r);
+            // Conservative bound on |feature - point| for `d2 <= rw2` in f32, with slack for
+            // the rounding of the cell computations (performance only: the exact tests follow).
+            let reach = rw * 1.001 + 1e-3 + px.abs().max(py.abs()) * 1e-5;
+            let Some((fx0, fx1, fy0, fy1)) = fg.range(px, py, reach) else {
+                continue;
+            };
+            let c = grid.cell_of(px, py);
+            let (cx, cy) = ((c % grid.cols) as u32, (c / grid.cols) as u32);
+            self.cand_slot.clear();
+            self.cand_own.clear();
+            for fcy in fy0..=fy1 {
+                let row = fcy * fg.cols;
+                let a = self.f_starts.get(row + fx0).copied().unwrap_or(0) as usize;
+                let b = self.f_starts.get(row + fx1 + 1).copied().unwrap_or(0) as usize;
+                let (Some(xs), Some(ys), Some(ranges)) = (
+                    self.f_x.get(a..b),
+                    self.f_y.get(a..b),
+                    self.f_range.get(a..b),
+                ) else {
+                    continue;
+                };
+                for (k, ((&x, &y), range)) in xs.iter().zip(ys).zip(ranges).enumerate() {
+                    // Same expression as the reference (feature minus point).
+                    let dx = x - px;
+                    let dy = y - py;
+                    let d2 = dx * dx + dy * dy;
+                    if d2 <= rw2 {
+                        let [a0, a1, b0, b1] = *range;
+                        // The reference reaches this point only through these cell tests.
+                        if cx >= a0
+                            && cx <= a1
+                            && cy >= b0
+                            && cy <= b1
+                            && grid.reaches(cx as usize, cy as usize, x, y)
+                        {
+                            self.cand_slot.push((a + k) as u32);
+                            self.cand_own.push(d2 <= rr);
+                        }
                     }
-                    result.matches.push(Match {
-                        feature_index: fi,
-                        map_index: projected.get(pi as usize).map_or(u32::MAX, |p| p.map_index),
-                        projected_index: pi,
-                        distance_sq: d,
-                    });
-                } else {
-                    result.unmatched_features.push(fi);
-                    result.unmatched_reasons.push(UnmatchedReason::LostConflict);
                 }
             }
-            Err(reason) => {
-                result.unmatched_features.push(fi);
-                result.unmatched_reasons.push(reason);
+            if self.cand_slot.is_empty() {
+                continue;
+            }
+            let Some(pd) = map_descriptors.get(p.map_index as usize) else {
+                continue;
+            };
+            self.dists.clear();
+            distances_sq_into(pd, &self.f_desc, &self.cand_slot, &mut self.dists);
+            let key = ((c as u64) << 32) | pi as u64;
+            for ((&s, &own), &d) in self.cand_slot.iter().zip(&self.cand_own).zip(&self.dists) {
+                if let Some(st) = self.f_state.get_mut(s as usize) {
+                    st.push(key, d, own);
+                }
             }
         }
     }
-    result.unseen_points = owner
-        .iter()
-        .enumerate()
-        .filter(|(_, o)| o.1 == u32::MAX)
-        .map(|(pi, _)| pi as u32)
-        .collect();
-    result.stats = stats;
-    Ok(result)
+}
+
+/// Geometry of the feature grid (cells of at least `cell_size_px` over the features' bounds).
+#[derive(Debug, Clone, Copy, Default)]
+struct FeatureGeom {
+    x0: f32,
+    y0: f32,
+    inv_cell: f32,
+    cols: usize,
+    rows: usize,
+}
+
+impl FeatureGeom {
+    const EMPTY: FeatureGeom = FeatureGeom {
+        x0: 0.0,
+        y0: 0.0,
+        inv_cell: 1.0,
+        cols: 0,
+        rows: 0,
+    };
+
+    /// Cell of a feature (clamped into the grid).
+    #[inline]
+    fn cell_of(&self, x: f32, y: f32) -> usize {
+        let cx = (floor_f32((x - self.x0) * self.inv_cell).max(0.0) as usize).min(self.cols - 1);
+        let cy = (floor_f32((y - self.y0) * self.inv_cell).max(0.0) as usize).min(self.rows - 1);
+        cy * self.cols + cx
+    }
+
+    /// Inclusive cell range `(cx0, cx1, cy0, cy1)` covering `[x - r, x + r] x [y - r, y + r]`,
+    /// `None` if it misses the grid. Every feature within that square lies in these cells:
+    /// the cell computation is monotonic in the coordinate.
+    #[inline]
+    fn range(&self, x: f32, y: f32, r: f32) -> Option<(usize, usize, usize, usize)> {
+        if self.cols == 0 {
+            return None;
+        }
+        let lo_x = floor_f32((x - r - self.x0) * self.inv_cell);
+        let hi_x = floor_f32((x + r - self.x0) * self.inv_cell);
+        let lo_y = floor_f32((y - r - self.y0) * self.inv_cell);
+        let hi_y = floor_f32((y + r - self.y0) * self.inv_cell);
+        let (cols, rows) = (self.cols as f32, self.rows as f32);
+        if !(hi_x >= 0.0 && hi_y >= 0.0 && lo_x < cols && lo_y < rows) {
+            return None;
+        }
+        Some((
+            lo_x.max(0.0) as usize,
+            hi_x.min(cols - 1.0) as usize,
+            lo_y.max(0.0) as usize,
+            hi_y.min(rows - 1.0) as usize,
+        ))
+    }
 }
 
 #[cfg(test)]
@@ -981,6 +1454,130 @@ mod tests {
             }
         }
         assert_eq!(base.stats.distances_computed, brute);
+    }
+
+    #[test]
+    fn optimised_pass_equals_the_reference_on_random_scenes() {
+        // Random scenes with many ties (descriptors from a 4-letter alphabet), points with
+        // zero, small, large, infinite and invalid radii, features off the grid and NaN, and
+        // every combination of ratio radius and cell size. The whole MatchResult must agree.
+        let mut s = 0x5EED_u64;
+        let mut next = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        let mut matcher = Matcher::new();
+        let mut total_matches = 0;
+        let mut total_ambiguous = 0;
+        for trial in 0..60 {
+            let n_map = 50 + (next() % 400) as usize;
+            let alphabet = if trial % 3 == 0 { 2 } else { 4 };
+            let map: Vec<Descriptor> = (0..n_map)
+                .map(|_| std::array::from_fn(|_| (next() % alphabet) as u8 * 20))
+                .collect();
+            let (w, h) = (50.0 + (next() % 300) as f32, 40.0 + (next() % 200) as f32);
+            let mut proj: Vec<ProjectedPoint> = Vec::new();
+            for i in 0..n_map as u32 {
+                if next() % 5 == 0 {
+                    continue; // not projected
+                }
+                let r = match next() % 10 {
+                    0 => 0.0,
+                    1 => f32::INFINITY,
+                    2 => -1.0,
+                    3 => 40.0 + (next() % 4000) as f32 / 100.0,
+                    _ => (next() % 1500) as f32 / 100.0,
+                };
+                let x = if next() % 50 == 0 {
+                    f32::NAN
+                } else {
+                    (next() % 10_000) as f32 / 10_000.0 * w
+                };
+                proj.push(pp(i, x, (next() % 10_000) as f32 / 10_000.0 * h, r));
+            }
+            // Shuffle so the projected order is not the map order.
+            for i in (1..proj.len()).rev() {
+                proj.swap(i, (next() % (i as u64 + 1)) as usize);
+            }
+            // Every fourth scene on integer pixels and radii: distances land exactly on the
+            // circles (the inclusive tests must agree too).
+            let snap = trial % 4 == 1;
+            if snap {
+                for p in &mut proj {
+                    p.pixel_px = [p.pixel_px[0].round(), p.pixel_px[1].round()];
+                    p.radius_px = p.radius_px.round();
+                }
+            }
+            let mut f = FrameFeatures::default();
+            for i in 0..(20 + next() % 300) {
+                let (x, y, d) = if i % 2 == 0 && !proj.is_empty() {
+                    let p = proj[(next() % proj.len() as u64) as usize];
+                    let src = map[p.map_index as usize];
+                    let jitter = |v: u64| (v % 600) as f32 / 100.0 - 3.0;
+                    (
+                        p.pixel_px[0] + jitter(next()),
+                        p.pixel_px[1] + jitter(next()),
+                        std::array::from_fn(|k| {
+                            if next() % 8 == 0 {
+                                src[k].wrapping_add(20)
+                            } else {
+                                src[k]
+                            }
+                        }),
+                    )
+                } else {
+                    let x = match next() % 40 {
+                        0 => f32::NAN,
+                        1 => -1.0e9,
+                        2 => w + 30.0,
+                        _ => (next() % 10_000) as f32 / 10_000.0 * w,
+                    };
+                    (
+                        x,
+                        (next() % 10_000) as f32 / 10_000.0 * h,
+                        std::array::from_fn(|_| (next() % alphabet) as u8 * 20),
+                    )
+                };
+                let (x, y) = if snap { (x.round(), y.round()) } else { (x, y) };
+                f.keypoints.push(kp(x, y));
+                f.descriptors.push(d);
+            }
+            for ratio_radius_px in [0.0, 8.0, 25.0] {
+                for cell_size_px in [1.0, 5.0, 16.0, 200.0] {
+                    let c = MatchConfig {
+                        ratio_radius_px,
+                        cell_size_px,
+                        max_distance_sq: if trial % 2 == 0 { 1_000_000 } else { 30_000 },
+                        max_distance_sq_single: 20_000,
+                        max_radius_px: 30.0,
+                        ..MatchConfig::default()
+                    };
+                    let want = directed_match_reference(&proj, &map, &f, &c).expect("valid");
+                    let got = matcher.run(&proj, &map, &f, &c).expect("valid");
+                    assert_eq!(
+                        got, want,
+                        "trial {trial}, ratio radius {ratio_radius_px}, cell {cell_size_px}"
+                    );
+                    assert_eq!(directed_match(&proj, &map, &f, &c).expect("valid"), want);
+                    total_matches += want.matches.len();
+                    total_ambiguous += want
+                        .unmatched_reasons
+                        .iter()
+                        .filter(|&&r| r == UnmatchedReason::Ambiguous)
+                        .count();
+                }
+            }
+        }
+        assert!(
+            total_matches > 1000,
+            "scenes must produce matches: {total_matches}"
+        );
+        assert!(
+            total_ambiguous > 1000,
+            "and ties / ambiguity: {total_ambiguous}"
+        );
     }
 
     #[test]
