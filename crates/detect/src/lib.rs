@@ -12,6 +12,7 @@ pub mod error;
 pub mod features;
 pub mod frame;
 pub mod matching;
+pub mod parallax;
 pub mod projection;
 pub mod refine;
 pub mod regions;
@@ -21,6 +22,7 @@ pub use error::DetectError;
 pub use features::{FrameFeatures, Keypoint};
 pub use frame::{detect_frame, FrameConfig, FrameDetection, StageTimings};
 pub use matching::{directed_match, Match, MatchConfig, MatchResult, UnmatchedReason};
+pub use parallax::{find_objects, ObjectRegion, ParallaxConfig, ParallaxResult, View};
 pub use projection::{PoseCovariance, PoseUncertainty, ProjectedPoint};
 pub use refine::{
     refine_pose, CamFromWorld, CameraProjection, Correspondence, RefineConfig, RefineOutcome,

@@ -199,10 +199,6 @@ fn replay_refuses_missing_and_malformed_inputs() {
 }
 
 #[test]
-#[cfg_attr(
-    debug_assertions,
-    ignore = "runs SIFT on 22 frames: cargo test --release -p mapdelta --test replay"
-)]
 fn replay_at_max_speed_processes_every_frame_and_meets_the_goals() {
     if !fixture_present() {
         return;

@@ -6,6 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
+use mapdelta_detect::parallax::ParallaxConfig;
 use mapdelta_detect::projection::{ProjectionConfig, RadiusMode};
 use mapdelta_detect::regions::RegionConfig;
 use mapdelta_detect::{FrameConfig, MatchConfig, RefineConfig};
@@ -462,6 +463,110 @@ impl RegionsSection {
     }
 }
 
+/// Multi-view change test ([`ParallaxConfig`], `docs/change-score.md`): unmatched features
+/// triangulated against the previous and the next processed frame, objects where they lie in
+/// front of the map. When enabled, its objects are the frame's detections, and each frame's
+/// result leaves the compute stage once the next frame has been processed (one frame of
+/// latency; the last frame of a run uses its previous frame only).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ParallaxSection {
+    /// Use the multi-view test (false: the single-frame DBSCAN regions are the detections).
+    pub enabled: bool,
+    /// Frames further apart in exposure time are not neighbours, microseconds.
+    pub max_neighbour_gap_us: u64,
+    /// Largest distance of a candidate from the epipolar line, pixels.
+    pub epipolar_px: f64,
+    /// Lowe ratio between the two frames' descriptors.
+    pub ratio: f32,
+    /// Largest accepted descriptor distance (not squared), uint8 units.
+    pub max_distance: u32,
+    /// Smallest angle between the two rays of a triangulated feature, degrees.
+    pub min_parallax_deg: f64,
+    /// Neighbouring frames closer than this are not used, metres.
+    pub min_baseline_m: f64,
+    /// Triangulated depths below this are discarded, metres.
+    pub min_depth_m: f64,
+    /// Triangulated depths above this are discarded, metres.
+    pub max_depth_m: f64,
+    /// Map points projected within this radius give the surface depth, pixels.
+    pub surface_radius_px: f32,
+    /// The surface depth is this percentile (0-1) of their depths.
+    pub surface_percentile: f32,
+    /// Radius of the hidden-map-point test, pixels.
+    pub occlusion_radius_px: f32,
+    /// A map point is hidden when a neighbour is nearer by this share of its depth.
+    pub occlusion_ratio: f32,
+    /// In front of the map: depth / surface depth below this.
+    pub front_ratio_max: f64,
+    /// Ratios below this are mismatches.
+    pub front_ratio_min: f64,
+    /// DBSCAN radius over the seeds' 3D positions, metres.
+    pub cluster_eps_m: f64,
+    /// DBSCAN min_samples; also the fewest seeds of an object.
+    pub cluster_min_points: usize,
+    /// Map points within this horizontal distance give an object's ground height, metres.
+    pub ground_radius_m: f64,
+    /// The ground height is this percentile (0-1) of their heights.
+    pub ground_percentile: f64,
+    /// Object boxes overlapping by more than this IoU are merged.
+    pub merge_iou: f32,
+}
+
+impl Default for ParallaxSection {
+    fn default() -> Self {
+        let d = ParallaxConfig::default();
+        Self {
+            enabled: true,
+            max_neighbour_gap_us: 10_000_000,
+            epipolar_px: d.epipolar_px,
+            ratio: d.ratio,
+            max_distance: d.max_distance,
+            min_parallax_deg: d.min_parallax_deg,
+            min_baseline_m: d.min_baseline_m,
+            min_depth_m: d.min_depth_m,
+            max_depth_m: d.max_depth_m,
+            surface_radius_px: d.surface_radius_px,
+            surface_percentile: d.surface_percentile,
+            occlusion_radius_px: d.occlusion_radius_px,
+            occlusion_ratio: d.occlusion_ratio,
+            front_ratio_max: d.front_ratio_max,
+            front_ratio_min: d.front_ratio_min,
+            cluster_eps_m: d.cluster_eps_m,
+            cluster_min_points: d.cluster_min_points,
+            ground_radius_m: d.ground_radius_m,
+            ground_percentile: d.ground_percentile,
+            merge_iou: d.merge_iou,
+        }
+    }
+}
+
+impl ParallaxSection {
+    /// The detect crate's config.
+    pub fn to_detect(&self) -> ParallaxConfig {
+        ParallaxConfig {
+            epipolar_px: self.epipolar_px,
+            ratio: self.ratio,
+            max_distance: self.max_distance,
+            min_parallax_deg: self.min_parallax_deg,
+            min_baseline_m: self.min_baseline_m,
+            min_depth_m: self.min_depth_m,
+            max_depth_m: self.max_depth_m,
+            surface_radius_px: self.surface_radius_px,
+            surface_percentile: self.surface_percentile,
+            occlusion_radius_px: self.occlusion_radius_px,
+            occlusion_ratio: self.occlusion_ratio,
+            front_ratio_max: self.front_ratio_max,
+            front_ratio_min: self.front_ratio_min,
+            cluster_eps_m: self.cluster_eps_m,
+            cluster_min_points: self.cluster_min_points,
+            ground_radius_m: self.ground_radius_m,
+            ground_percentile: self.ground_percentile,
+            merge_iou: self.merge_iou,
+        }
+    }
+}
+
 /// The whole file.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -480,6 +585,8 @@ pub struct PipelineConfig {
     pub refine: RefineSection,
     /// Change regions.
     pub regions: RegionsSection,
+    /// Multi-view change test.
+    pub parallax: ParallaxSection,
 }
 
 impl PipelineConfig {
@@ -584,6 +691,10 @@ impl PipelineConfig {
             .to_detect()
             .validate()
             .map_err(|e| invalid("regions", e.to_string()))?;
+        self.parallax
+            .to_detect()
+            .validate()
+            .map_err(|e| invalid("parallax", e.to_string()))?;
         Ok(())
     }
 }

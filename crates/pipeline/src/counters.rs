@@ -210,6 +210,8 @@ pub enum Stage {
     SecondPass,
     /// Clustering and region scoring.
     Regions,
+    /// Multi-view test against the neighbouring frames (triangulation, objects).
+    Parallax,
     /// Annotated PNG.
     Annotate,
     /// Whole compute job.
@@ -218,7 +220,7 @@ pub enum Stage {
 
 impl Stage {
     /// Every stage, in pipeline order.
-    pub const ALL: [Stage; 11] = [
+    pub const ALL: [Stage; 12] = [
         Stage::Pair,
         Stage::Queue,
         Stage::Decode,
@@ -228,6 +230,7 @@ impl Stage {
         Stage::Refine,
         Stage::SecondPass,
         Stage::Regions,
+        Stage::Parallax,
         Stage::Annotate,
         Stage::Compute,
     ];
@@ -244,6 +247,7 @@ impl Stage {
             Stage::Refine => "refine",
             Stage::SecondPass => "second_pass",
             Stage::Regions => "regions",
+            Stage::Parallax => "parallax",
             Stage::Annotate => "annotate",
             Stage::Compute => "compute",
         }

@@ -290,6 +290,7 @@ mod tests {
             frame_features: 0,
             matches: 0,
             stage_ms: BTreeMap::new(),
+            position_enu_m: None,
         }
     }
 

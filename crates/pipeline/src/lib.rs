@@ -7,6 +7,8 @@
 //! - [`stages`]: the compute stages as plain functions (decode, extract, project + match,
 //!   regions, annotate).
 //! - [`mailbox`]: the hand-off with the overload policy (newest frame wins).
+//! - [`multiview`]: holds each frame until its successor is processed, then replaces its
+//!   regions by the multi-view test's objects.
 //! - [`runner`]: tasks, bounded channels, the named compute pool, telemetry sharing, replay.
 //! - [`counters`]: typed drop reasons, counters, stage times.
 //! - [`sink`]: detection records, the [`sink::DetectionSink`] trait, JSONL.
@@ -17,6 +19,7 @@ pub mod config;
 pub mod counters;
 pub mod eval;
 pub mod mailbox;
+pub mod multiview;
 pub mod runner;
 pub mod sink;
 pub mod source;

@@ -35,11 +35,13 @@ use crate::counters::{
     micros, CounterSnapshot, Counters, DropReason, Stage, StageStats, StageTimes,
 };
 use crate::mailbox::{Mailbox, PutOutcome};
+use crate::multiview::{HeldFrame, ParallaxWindow};
 use crate::sink::{DetectionSink, FrameResult, RegionOut, SinkError};
 use crate::source::{FlightDir, FrameData, FrameTime, SourceError, SourceFrame};
 use crate::stages::{
     decode_frame, detect, draw_boxes, extract_features, Detector, FrameDrop, PoseSource,
 };
+use mapdelta_detect::parallax::View;
 
 /// A pipeline failure (not a per-frame drop: those are counted).
 #[derive(Debug, thiserror::Error)]
@@ -251,7 +253,7 @@ fn compute_job<D: AsRef<[u8]>>(
     job: Job,
     annotate_dir: Option<&std::path::Path>,
     require_size: bool,
-) -> Result<FrameResult, FrameDrop> {
+) -> Result<Computed, FrameDrop> {
     let Job {
         frame,
         paired,
@@ -283,25 +285,32 @@ fn compute_job<D: AsRef<[u8]>>(
         &mut times,
     )?;
     let regions = &outcome.regions;
+    let hold = det.parallax.is_some();
     let mut annotated = None;
+    let mut keep_rgb = None;
     if let Some(dir) = annotate_dir {
-        let boxes: Vec<[f32; 4]> = regions.iter().map(|r| r.bbox_px).collect();
-        let path = dir.join(format!("{:04}.png", frame.seq));
-        let mut rgb = decoded.rgb;
-        let r = times.time(Stage::Annotate, || {
-            draw_boxes(&mut rgb, &boxes, [255, 0, 0], 3);
-            rgb.save(&path)
-        });
-        match r {
-            Ok(()) => annotated = Some(path),
-            Err(e) => {
-                tracing::warn!(path = %path.display(), error = %e, "annotated image not written")
+        if hold {
+            // Drawn when the multi-view stage has the final regions.
+            keep_rgb = Some(decoded.rgb);
+        } else {
+            let boxes: Vec<[f32; 4]> = regions.iter().map(|r| r.bbox_px).collect();
+            let path = dir.join(format!("{:04}.png", frame.seq));
+            let mut rgb = decoded.rgb;
+            let r = times.time(Stage::Annotate, || {
+                draw_boxes(&mut rgb, &boxes, [255, 0, 0], 3);
+                rgb.save(&path)
+            });
+            match r {
+                Ok(()) => annotated = Some(path),
+                Err(e) => {
+                    tracing::warn!(path = %path.display(), error = %e, "annotated image not written")
+                }
             }
         }
     }
     times.add(Stage::Compute, micros(start.elapsed()));
     let center = outcome.pose.center_in_a();
-    Ok(FrameResult {
+    let result = FrameResult {
         seq: frame.seq,
         exposure_time_us: paired.exposure_time_us,
         exposure_boot_us: paired.exposure_boot_us,
@@ -329,11 +338,30 @@ fn compute_job<D: AsRef<[u8]>>(
                 features: r.feature_count,
                 score: r.score,
                 density: r.density,
+                position_enu_m: None,
             })
             .collect(),
         times,
         annotated,
-    })
+    };
+    if !hold {
+        return Ok(Computed::Done(result));
+    }
+    let view = View::new(&det.camera, outcome.pose, &features, &outcome.matches)
+        .map_err(|e| FrameDrop::new(DropReason::Detect, e.to_string()))?;
+    Ok(Computed::Held(Box::new(HeldFrame {
+        result,
+        view,
+        projection: outcome.projection.points,
+        rgb: keep_rgb,
+    })))
+}
+
+/// What a compute job produced: a finished frame, or one that waits for its successor.
+#[derive(Debug)]
+enum Computed {
+    Done(FrameResult),
+    Held(Box<HeldFrame>),
 }
 
 /// Runs the stages from `frames` to `sink` until the frame channel closes and every frame is
@@ -421,6 +449,7 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
         let annotate = parts.annotate_dir.clone();
         let require_size = p.require_camera_size;
         worker_tasks.push(tokio::spawn(async move {
+            let mut window = ParallaxWindow::default();
             while let Some(mut job) = mailbox.take().await {
                 job.times.add(Stage::Queue, micros(job.enqueued.elapsed()));
                 let span = job.span.clone();
@@ -431,24 +460,48 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
                 let out = pool
                     .run(move || {
                         let r = job_span.in_scope(|| {
-                            compute_job(
+                            match compute_job(
                                 &det,
                                 &mut extractor,
                                 job,
                                 annotate.as_deref(),
                                 require_size,
-                            )
+                            ) {
+                                Err(d) => Some(Err(d)),
+                                Ok(Computed::Done(res)) => Some(Ok(res)),
+                                Ok(Computed::Held(held)) => {
+                                    window.push(&det, *held, annotate.as_deref()).map(Ok)
+                                }
+                            }
                         });
-                        (extractor, r)
+                        (extractor, window, r)
                     })
                     .await;
-                let Some((ex, r)) = out else {
+                let Some((ex, w, r)) = out else {
                     return Err(PipelineError::Panicked { seq });
                 };
                 extractor = ex;
-                if tx.send((span, r)).await.is_err() {
-                    break;
+                window = w;
+                if let Some(r) = r {
+                    // A held frame leaves with the next frame's job: give it its own span.
+                    let span = match &r {
+                        Ok(res) if res.seq != seq => tracing::info_span!("frame", seq = res.seq),
+                        _ => span,
+                    };
+                    if tx.send((span, r)).await.is_err() {
+                        return Ok(());
+                    }
                 }
+            }
+            // End of stream: the last held frame, against its previous frame only.
+            let det2 = det.clone();
+            let annotate2 = annotate.clone();
+            let out = pool
+                .run(move || window.flush(&det2, annotate2.as_deref()))
+                .await;
+            if let Some(Some(res)) = out {
+                let span = tracing::info_span!("frame", seq = res.seq);
+                let _ = tx.send((span, Ok(res))).await;
             }
             Ok(())
         }));

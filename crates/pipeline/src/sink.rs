@@ -22,6 +22,8 @@ pub struct RegionOut {
     pub score: f32,
     /// Features per 1000 px² of the box.
     pub density: f32,
+    /// Estimated 3D position of the change (multi-view test), world ENU metres.
+    pub position_enu_m: Option<[f64; 3]>,
 }
 
 /// Everything the pipeline learned about one processed frame.
@@ -97,6 +99,10 @@ pub struct DetectionRecord {
     /// Stage durations of this frame, milliseconds.
     #[serde(default)]
     pub stage_ms: BTreeMap<String, f64>,
+    /// Estimated 3D position of the change (multi-view test), world ENU metres relative to
+    /// the map origin; absent for single-frame regions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub position_enu_m: Option<[f64; 3]>,
 }
 
 fn snake<T: Serialize>(v: &T) -> String {
@@ -136,6 +142,7 @@ impl FrameResult {
                 frame_features: self.frame_features,
                 matches: self.matches,
                 stage_ms: stage_ms.clone(),
+                position_enu_m: r.position_enu_m,
             })
             .collect()
     }
@@ -271,6 +278,7 @@ mod tests {
                 features: 25,
                 score: 0.995,
                 density: 1.5,
+                position_enu_m: Some([0.9, -0.5, 0.2]),
             }],
             times,
             annotated: None,

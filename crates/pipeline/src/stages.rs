@@ -104,6 +104,11 @@ pub struct Detector<D: AsRef<[u8]>> {
     pub camera: Camera,
     /// The per-frame chain's parameters.
     pub frame: FrameConfig,
+    /// The multi-view test's parameters (`None`: disabled, single-frame regions are the
+    /// detections).
+    pub parallax: Option<mapdelta_detect::ParallaxConfig>,
+    /// Frames further apart in exposure time are not multi-view neighbours, µs.
+    pub max_neighbour_gap_us: u64,
 }
 
 impl<D: AsRef<[u8]>> Detector<D> {
@@ -113,6 +118,8 @@ impl<D: AsRef<[u8]>> Detector<D> {
             map,
             camera,
             frame: cfg.frame_config(),
+            parallax: cfg.parallax.enabled.then(|| cfg.parallax.to_detect()),
+            max_neighbour_gap_us: cfg.parallax.max_neighbour_gap_us,
         }
     }
 }

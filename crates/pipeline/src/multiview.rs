@@ -1,0 +1,160 @@
+//! The multi-view stage: each processed frame waits (one frame) for its successor, then its
+//! detections come from the multi-view test ([`mapdelta_detect::parallax`]) against the
+//! previous and the next processed frame.
+//!
+//! Invariants: frames leave in the order they were processed; every frame pushed leaves
+//! exactly once (from [`ParallaxWindow::push`] when the next frame arrives, or from
+//! [`ParallaxWindow::flush`] at the end of the stream); a neighbour further than
+//! `max_neighbour_gap_us` away in exposure time is not used. The window holds at most two
+//! frames' features (a few MB) and, when annotating, one decoded image.
+
+use std::path::Path;
+use std::time::Instant;
+
+use image::RgbImage;
+use mapdelta_detect::parallax::{find_objects, View};
+use mapdelta_detect::ProjectedPoint;
+
+use crate::counters::{micros, Stage};
+use crate::sink::{FrameResult, RegionOut};
+use crate::stages::{draw_boxes, Detector};
+
+/// A processed frame waiting for its successor.
+#[derive(Debug)]
+pub struct HeldFrame {
+    /// Its result so far (the single-frame regions, replaced when it leaves).
+    pub result: FrameResult,
+    /// Its features as seen by the multi-view test.
+    pub view: View,
+    /// Its final projection of the map.
+    pub projection: Vec<ProjectedPoint>,
+    /// The decoded image, kept only when annotated PNGs are written.
+    pub rgb: Option<RgbImage>,
+}
+
+impl HeldFrame {
+    fn time_us(&self) -> u64 {
+        self.result.exposure_boot_us
+    }
+}
+
+/// The frames the multi-view test still needs: the last one that left (as a neighbour) and
+/// the one waiting for its successor.
+#[derive(Debug, Default)]
+pub struct ParallaxWindow {
+    previous: Option<(View, u64)>,
+    pending: Option<HeldFrame>,
+}
+
+impl ParallaxWindow {
+    /// Adds the newest processed frame; returns the frame before it, now complete.
+    pub fn push<D: AsRef<[u8]>>(
+        &mut self,
+        det: &Detector<D>,
+        frame: HeldFrame,
+        annotate_dir: Option<&Path>,
+    ) -> Option<FrameResult> {
+        let out = self.pending.take().map(|held| {
+            let next = Some((&frame.view, frame.time_us()));
+            self.finish(det, held, next, annotate_dir)
+        });
+        self.pending = Some(frame);
+        out
+    }
+
+    /// End of stream: the waiting frame, tested against its previous frame only.
+    pub fn flush<D: AsRef<[u8]>>(
+        &mut self,
+        det: &Detector<D>,
+        annotate_dir: Option<&Path>,
+    ) -> Option<FrameResult> {
+        let held = self.pending.take()?;
+        Some(self.finish(det, held, None, annotate_dir))
+    }
+
+    fn finish<D: AsRef<[u8]>>(
+        &mut self,
+        det: &Detector<D>,
+        held: HeldFrame,
+        next: Option<(&View, u64)>,
+        annotate_dir: Option<&Path>,
+    ) -> FrameResult {
+        let HeldFrame {
+            mut result,
+            view,
+            projection,
+            rgb,
+        } = held;
+        let t = Instant::now();
+        let now_us = result.exposure_boot_us;
+        let max_gap = det.max_neighbour_gap_us;
+        let near = |time_us: u64| now_us.abs_diff(time_us) <= max_gap;
+        let mut neighbours: Vec<&View> = Vec::with_capacity(2);
+        if let Some((v, time_us)) = &self.previous {
+            if near(*time_us) {
+                neighbours.push(v);
+            }
+        }
+        if let Some((v, time_us)) = next {
+            if near(time_us) {
+                neighbours.push(v);
+            }
+        }
+        if let Some(cfg) = &det.parallax {
+            match find_objects(
+                det.map.positions_enu_m(),
+                &det.camera,
+                &view,
+                &projection,
+                &neighbours,
+                cfg,
+            ) {
+                Ok(found) => {
+                    tracing::debug!(
+                        seq = result.seq,
+                        neighbours = found.neighbours_used,
+                        triangulated = found.triangulated.len(),
+                        objects = found.objects.len(),
+                        "multi-view test"
+                    );
+                    result.regions = found
+                        .objects
+                        .iter()
+                        .map(|o| {
+                            let b = o.bbox_px;
+                            let area = ((b[2] - b[0]) * (b[3] - b[1])).max(1.0);
+                            RegionOut {
+                                bbox_px: b,
+                                features: o.seeds,
+                                score: o.score,
+                                density: o.seeds as f32 * 1000.0 / area,
+                                position_enu_m: Some(o.center_world_m),
+                            }
+                        })
+                        .collect();
+                }
+                Err(e) => {
+                    // A config error is caught at start; keep the frame, without regions.
+                    tracing::warn!(seq = result.seq, error = %e, "multi-view test failed");
+                    result.regions.clear();
+                }
+            }
+        }
+        result.times.add(Stage::Parallax, micros(t.elapsed()));
+        if let (Some(dir), Some(mut rgb)) = (annotate_dir, rgb) {
+            let t = Instant::now();
+            let boxes: Vec<[f32; 4]> = result.regions.iter().map(|r| r.bbox_px).collect();
+            let path = dir.join(format!("{:04}.png", result.seq));
+            draw_boxes(&mut rgb, &boxes, [255, 0, 0], 3);
+            match rgb.save(&path) {
+                Ok(()) => result.annotated = Some(path),
+                Err(e) => {
+                    tracing::warn!(path = %path.display(), error = %e, "annotated image not written")
+                }
+            }
+            result.times.add(Stage::Annotate, micros(t.elapsed()));
+        }
+        self.previous = Some((view, now_us));
+        result
+    }
+}
