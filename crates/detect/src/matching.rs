@@ -225,6 +225,14 @@ fn floor_f32(v: f32) -> f32 {
 /// Gather descriptors into grid order when each is expected in at least this many distances.
 const GATHER_MIN_USES: f64 = 4.0;
 
+/// Feature-grid cell size of [`Matcher`] in units of the points' mean ratio-circle radius
+/// (performance only).
+const FEATURE_CELL_PER_RADIUS: f32 = 2.0;
+
+/// [`Matcher`] visits the projected points in windows of this many, each in feature-cell
+/// order (performance only).
+const POINT_CHUNK: usize = 2048;
+
 /// Upper bound on grid cells (the cell size grows if the points spread over a larger area).
 const MAX_GRID_CELLS: f32 = 1_048_576.0;
 
@@ -858,6 +866,12 @@ pub struct Matcher {
     keyed: Vec<(u32, u32)>,
     f_next: Vec<u32>,
     fgeom: FeatureGeom,
+    hits: Vec<u32>,
+    /// Points: feature cell (`u32::MAX`: skipped), next free slot per cell, visiting order.
+    p_cell: Vec<u32>,
+    p_next: Vec<u32>,
+    p_order: Vec<u32>,
+    p_chunks: Vec<u32>,
     cand_slot: Vec<u32>,
     cand_own: Vec<bool>,
     dists: Vec<u32>,
@@ -901,7 +915,18 @@ impl Matcher {
         self.candidate
             .resize(features.len(), Err(UnmatchedReason::NoCandidate));
         if grid.cols > 0 {
-            self.bucket_features(&grid, features, cfg.cell_size_px);
+            // Feature cells about as large as the points' typical ratio-circle diameter: a
+            // point then looks at 1-2 cells per axis (few rows, few empty cells).
+            let (mut sum_rw, mut n_rw) = (0.0f64, 0usize);
+            for &r in &self.radii {
+                if !r.is_nan() {
+                    sum_rw += f64::from(r.max(cfg.ratio_radius_px));
+                    n_rw += 1;
+                }
+            }
+            let mean_rw = (sum_rw / n_rw.max(1) as f64) as f32;
+            let cell = cfg.cell_size_px.max(FEATURE_CELL_PER_RADIUS * mean_rw);
+            self.bucket_features(&grid, features, cell);
             self.scan_points(&grid, projected, map_descriptors, cfg);
             for (k, st) in self.f_state.iter().enumerate() {
                 if st.inside_key == u64::MAX {
@@ -1031,10 +1056,80 @@ impl Matcher {
         if fg.cols == 0 {
             return;
         }
-        for (pi, (p, &r)) in projected.iter().zip(&self.radii).enumerate() {
-            if r.is_nan() {
-                continue;
+        self.hits.clear();
+        self.hits.resize(self.f_x.len() + 1, 0);
+        // Visiting order: the projected points in windows of `POINT_CHUNK` (consecutive in
+        // projected order, i.e. a stretch of the map's descriptor table), each window in
+        // row-major order of the feature cell its points fall in (stable by projected index).
+        // Consecutive points then look at the same few feature cells, whose positions,
+        // descriptors and states stay in L1/L2 (in projected order consecutive points are
+        // typically 30-130 px apart, and candidates missed the cache in the feature arrays),
+        // while the map's descriptors are still read one window at a time. Only the visiting
+        // order changes: candidates are ranked by `(distance, key)`, independent of it.
+        let n_fc = fg.cols * fg.rows;
+        let chunk = POINT_CHUNK.max(1);
+        self.p_cell.clear();
+        self.p_cell
+            .extend(projected.iter().zip(&self.radii).map(|(p, r)| {
+                if r.is_nan() {
+                    u32::MAX
+                } else {
+                    fg.cell_of(p.pixel_px[0], p.pixel_px[1]) as u32
+                }
+            }));
+        self.p_order.clear();
+        self.p_order.resize(projected.len(), u32::MAX);
+        let mut base = 0usize;
+        self.p_chunks.clear();
+        for (ci, cells) in self.p_cell.chunks(chunk).enumerate() {
+            let first = ci * chunk;
+            self.p_chunks.push(base as u32);
+            self.p_next.clear();
+            self.p_next.resize(n_fc + 1, 0);
+            for &c in cells {
+                if let Some(k) = self.p_next.get_mut(c as usize + 1) {
+                    *k += 1;
+                }
             }
+            let mut run = base as u32;
+            for k in self.p_next.iter_mut() {
+                run += *k;
+                *k = run;
+            }
+            // p_next[c] = base + points of this chunk in cells < c.
+            for (j, &c) in cells.iter().enumerate() {
+                if let Some(slot) = self.p_next.get_mut(c as usize) {
+                    if let Some(o) = self.p_order.get_mut(*slot as usize) {
+                        *o = (first + j) as u32;
+                    }
+                    *slot += 1;
+                }
+            }
+            base = run as usize;
+        }
+        self.p_order.truncate(base);
+        let mut touched = 0u32;
+        let mut ci = 0usize;
+        for (k, &pi) in self.p_order.iter().enumerate() {
+            while self.p_chunks.get(ci).is_some_and(|&b| b as usize <= k) {
+                // Stream the window's points and descriptors into the cache (sequential reads,
+                // which the hardware prefetcher follows), before visiting them out of order.
+                let lo = (ci * chunk).min(projected.len());
+                let hi = ((ci + 1) * chunk).min(projected.len());
+                for p in projected.get(lo..hi).unwrap_or(&[]) {
+                    if let Some(d) = map_descriptors.get(p.map_index as usize) {
+                        touched = touched.wrapping_add(u32::from(d[0]) + u32::from(d[64]));
+                    }
+                }
+                ci += 1;
+            }
+            let (Some(p), Some(&r)) = (projected.get(pi as usize), self.radii.get(pi as usize))
+            else {
+                continue;
+            };
+            let Some(pd) = map_descriptors.get(p.map_index as usize) else {
+                continue;
+            };
             let (px, py) = (p.pixel_px[0], p.pixel_px[1]);
             let rw = r.max(cfg.ratio_radius_px);
             let (rw2, rr) = (rw * rw, r * r);
@@ -1044,47 +1139,61 @@ impl Matcher {
             let Some((fx0, fx1, fy0, fy1)) = fg.range(px, py, reach) else {
                 continue;
             };
-            let c = grid.cell_of(px, py);
-            let (cx, cy) = ((c % grid.cols) as u32, (c / grid.cols) as u32);
-            self.cand_slot.clear();
-            self.cand_own.clear();
+            // Pass 1, branch-free: every feature of the cells in range whose position passes
+            // the ratio circle `d2 <= rw2` (the only unpredictable test) goes to `hits`.
+            let mut n_hits = 0usize;
             for fcy in fy0..=fy1 {
                 let row = fcy * fg.cols;
                 let a = self.f_starts.get(row + fx0).copied().unwrap_or(0) as usize;
                 let b = self.f_starts.get(row + fx1 + 1).copied().unwrap_or(0) as usize;
-                let (Some(xs), Some(ys), Some(ranges)) = (
-                    self.f_x.get(a..b),
-                    self.f_y.get(a..b),
-                    self.f_range.get(a..b),
-                ) else {
+                let (Some(xs), Some(ys)) = (self.f_x.get(a..b), self.f_y.get(a..b)) else {
                     continue;
                 };
-                for (k, ((&x, &y), range)) in xs.iter().zip(ys).zip(ranges).enumerate() {
+                for (k, (&x, &y)) in xs.iter().zip(ys).enumerate() {
                     // Same expression as the reference (feature minus point).
                     let dx = x - px;
                     let dy = y - py;
                     let d2 = dx * dx + dy * dy;
-                    if d2 <= rw2 {
-                        let [a0, a1, b0, b1] = *range;
-                        // The reference reaches this point only through these cell tests.
-                        if cx >= a0
-                            && cx <= a1
-                            && cy >= b0
-                            && cy <= b1
-                            && grid.reaches(cx as usize, cy as usize, x, y)
-                        {
-                            self.cand_slot.push((a + k) as u32);
-                            self.cand_own.push(d2 <= rr);
-                        }
+                    // `hits` has a slot per feature plus one: a point sees a feature once.
+                    if let Some(h) = self.hits.get_mut(n_hits) {
+                        *h = (a + k) as u32;
                     }
+                    n_hits += usize::from(d2 <= rw2);
+                }
+            }
+            if n_hits == 0 {
+                continue;
+            }
+            // Pass 2: the reference reaches a pair only through its cell tests (they pass for
+            // nearly every hit), then the own-circle flag.
+            let c = grid.cell_of(px, py);
+            let (cx, cy) = ((c % grid.cols) as u32, (c / grid.cols) as u32);
+            self.cand_slot.clear();
+            self.cand_own.clear();
+            for &s in self.hits.get(..n_hits).unwrap_or(&[]) {
+                let (Some(&x), Some(&y), Some(&[a0, a1, b0, b1])) = (
+                    self.f_x.get(s as usize),
+                    self.f_y.get(s as usize),
+                    self.f_range.get(s as usize),
+                ) else {
+                    continue;
+                };
+                if cx >= a0
+                    && cx <= a1
+                    && cy >= b0
+                    && cy <= b1
+                    && grid.reaches(cx as usize, cy as usize, x, y)
+                {
+                    let dx = x - px;
+                    let dy = y - py;
+                    let d2 = dx * dx + dy * dy;
+                    self.cand_slot.push(s);
+                    self.cand_own.push(d2 <= rr);
                 }
             }
             if self.cand_slot.is_empty() {
                 continue;
             }
-            let Some(pd) = map_descriptors.get(p.map_index as usize) else {
-                continue;
-            };
             self.dists.clear();
             distances_sq_into(pd, &self.f_desc, &self.cand_slot, &mut self.dists);
             let key = ((c as u64) << 32) | pi as u64;
@@ -1094,6 +1203,7 @@ impl Matcher {
                 }
             }
         }
+        std::hint::black_box(touched);
     }
 }
 

@@ -124,6 +124,91 @@ fn pixel_covariance_blocks(
     jac * s_pc * jac.transpose() + Matrix2::identity() * kp_var
 }
 
+/// Upper bound on the spectral norm of a 3x3 matrix: `sqrt(‖M‖₁ ‖M‖∞)` (exact for diagonal
+/// matrices, no symmetry assumed).
+fn spectral_norm_bound(m: &Matrix3<f64>) -> f64 {
+    let col = (0..3)
+        .map(|j| (0..3).map(|i| m[(i, j)].abs()).sum::<f64>())
+        .fold(0.0, f64::max);
+    let row = (0..3)
+        .map(|i| (0..3).map(|j| m[(i, j)].abs()).sum::<f64>())
+        .fold(0.0, f64::max);
+    (col * row).sqrt()
+}
+
+/// The search radius of a point from its camera-frame position and projection Jacobian, with a
+/// shortcut for points whose radius is provably at the floor (most of the second pass): there
+/// the 2x2 pixel covariance is not computed.
+///
+/// The bound: `λ_max(J Σ_pc Jᵀ) <= ‖J‖_F² ‖Σ_pc‖₂` and, with `Σ_pc = Σtt - Σtω[p]×ᵀ - [p]×Σωt +
+/// [p]×Σωω[p]×ᵀ` and `‖[p]×‖₂ = |p|`, `‖Σ_pc‖₂ <= a + 2 b |p| + c |p|²` (a, b, c: bounds on the
+/// blocks' spectral norms). If `k² (bound + σ_kp²)`, with a relative margin of 1e-6 (far above
+/// the rounding of either computation), is below the floor², the full computation would return
+/// the floor too, so the result is identical.
+struct RadiusRule {
+    mode: RadiusMode,
+    s_tt: Matrix3<f64>,
+    s_tw: Matrix3<f64>,
+    s_ww: Matrix3<f64>,
+    kp_var: f64,
+    /// `(a, b, c, floor² / k², floor as f32)` when the shortcut applies.
+    floor: Option<(f64, f64, f64, f64, f32)>,
+}
+
+impl RadiusRule {
+    fn new(mode: &RadiusMode, cov: &PoseCovariance) -> RadiusRule {
+        let s_tt: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 0).into_owned();
+        let s_tw: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 3).into_owned();
+        let s_ww: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(3, 3).into_owned();
+        let kp_var = mode.keypoint_sigma_px().powi(2);
+        let floor = match *mode {
+            RadiusMode::FromCovariance {
+                sigma_factor,
+                min_radius_px,
+                ..
+            } if min_radius_px > 0.0 && sigma_factor > 0.0 => {
+                let t = (min_radius_px / sigma_factor).powi(2);
+                let (a, b, c) = (
+                    spectral_norm_bound(&s_tt),
+                    spectral_norm_bound(&s_tw),
+                    spectral_norm_bound(&s_ww),
+                );
+                [a, b, c, t].iter().all(|v| v.is_finite()).then_some((
+                    a,
+                    b,
+                    c,
+                    t,
+                    min_radius_px as f32,
+                ))
+            }
+            _ => None,
+        };
+        RadiusRule {
+            mode: *mode,
+            s_tt,
+            s_tw,
+            s_ww,
+            kp_var,
+            floor,
+        }
+    }
+
+    /// Same value as `mode.radius_px(|| pixel covariance)`.
+    #[inline]
+    fn radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
+        if let Some((a, b, c, t, floor)) = self.floor {
+            let p2 = pc.norm_squared();
+            let bound = jac.norm_squared() * (a + 2.0 * b * p2.sqrt() + c * p2) + self.kp_var;
+            if bound * (1.0 + 1e-6) < t {
+                return floor;
+            }
+        }
+        self.mode.radius_px(|| {
+            pixel_covariance_blocks(pc, jac, &self.s_tt, &self.s_tw, &self.s_ww, self.kp_var)
+        })
+    }
+}
+
 /// Largest eigenvalue of a symmetric 2x2 matrix (clamped at 0; NaN for NaN input).
 pub fn largest_eigenvalue_sym2(m: &Matrix2<f64>) -> f64 {
     let a = m[(0, 0)];
@@ -355,6 +440,7 @@ pub struct Projection {
     pub stats: ProjectionStats,
 }
 
+#[cfg(test)]
 /// `cos(a + b)` from `cos a` (a in [0, π]) and `b >= 0`; `-1` once `a + b >= π` (so every
 /// direction passes the `cos θ >= cos(a + b)` test).
 fn cos_widened(cos_a: f64, b: f64) -> f64 {
@@ -364,6 +450,18 @@ fn cos_widened(cos_a: f64, b: f64) -> f64 {
     }
     let sin_a = (1.0 - cos_a * cos_a).max(0.0).sqrt();
     cos_a * b.cos() - sin_a * b.sin()
+}
+
+/// `cos(a + b)` from `cos a` and `b` like `cos_widened` (the reference in the tests), with
+/// `cos b` and `sin b` given (the same value, without the trigonometry).
+#[inline]
+fn cos_widened_with(cos_a: f64, b: f64, cos_b: f64, sin_b: f64) -> f64 {
+    let cos_a = cos_a.clamp(-1.0, 1.0);
+    if cos_a <= -cos_b || b >= std::f64::consts::PI {
+        return -1.0;
+    }
+    let sin_a = (1.0 - cos_a * cos_a).max(0.0).sqrt();
+    cos_a * cos_b - sin_a * sin_b
 }
 
 /// Projects the map into a frame taken at `cam_from_world` with the given pose uncertainty.
@@ -431,11 +529,9 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
         1.0 / (1.0 + cfg.distance_slack_ratio),
         1.0 + cfg.distance_slack_ratio,
     );
-    let kp_var = cfg.radius.keypoint_sigma_px().powi(2);
-    // Blocks of the pose covariance for Σ_pc = Σtt - Σtω[p]ᵀ× - [p]×Σωt + [p]×Σωω[p]ᵀ×.
-    let s_tt: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 0).into_owned();
-    let s_tw: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 3).into_owned();
-    let s_ww: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(3, 3).into_owned();
+    let radius_rule = RadiusRule::new(&cfg.radius, cov);
+    // `cos(slack)` and `sin(slack)` once, not per point.
+    let (cos_slack, sin_slack) = (slack.cos(), slack.sin());
     let mut out = Projection::default();
     for range in map.query_frustum(&frustum) {
         for i in range {
@@ -465,7 +561,12 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
                     f64::from(vis.mean_view_dir_enu[2]),
                 );
                 let cos_theta = dir.dot(&to_cam) / dist;
-                let cos_min = cos_widened(f64::from(vis.cos_max_view_angle), slack);
+                let cos_min = cos_widened_with(
+                    f64::from(vis.cos_max_view_angle),
+                    slack,
+                    cos_slack,
+                    sin_slack,
+                );
                 if cos_theta.is_nan() || cos_theta < cos_min {
                     out.stats.view_angle_rejected += 1;
                     continue;
@@ -479,9 +580,7 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
                 out.stats.outside_image += 1;
                 continue;
             }
-            let radius_px = cfg
-                .radius
-                .radius_px(|| pixel_covariance_blocks(&pc, &jac, &s_tt, &s_tw, &s_ww, kp_var));
+            let radius_px = radius_rule.radius_px(&pc, &jac);
             out.points.push(ProjectedPoint {
                 map_index: i,
                 pixel_px: [px.x as f32, px.y as f32],
@@ -513,10 +612,7 @@ pub fn reproject<D: AsRef<[u8]>>(
     let t = cam_from_world.translation;
     let (w, h) = (f64::from(camera.width_px()), f64::from(camera.height_px()));
     let m = cfg.margin_px;
-    let kp_var = cfg.radius.keypoint_sigma_px().powi(2);
-    let s_tt: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 0).into_owned();
-    let s_tw: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 3).into_owned();
-    let s_ww: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(3, 3).into_owned();
+    let radius_rule = RadiusRule::new(&cfg.radius, cov);
     let mut out = Projection {
         points: Vec::with_capacity(previous.points.len()),
         stats: ProjectionStats {
@@ -546,9 +642,7 @@ pub fn reproject<D: AsRef<[u8]>>(
             out.stats.outside_image += 1;
             continue;
         }
-        let radius_px = cfg
-            .radius
-            .radius_px(|| pixel_covariance_blocks(&pc, &jac, &s_tt, &s_tw, &s_ww, kp_var));
+        let radius_px = radius_rule.radius_px(&pc, &jac);
         out.points.push(ProjectedPoint {
             map_index: prev.map_index,
             pixel_px: [px.x as f32, px.y as f32],
@@ -715,6 +809,84 @@ mod tests {
             RadiusMode::Fixed { radius_px: 2.5 }.radius_px(Matrix2::identity),
             2.5
         );
+    }
+
+    #[test]
+    fn floor_shortcut_gives_the_same_radius() {
+        // Covariances from tiny (everything at the floor) to large (nothing at the floor),
+        // correlated, some not PSD; points all over the image and at 0.5-20 m.
+        let cam = fixture_camera();
+        let mut g = Gauss(17);
+        let mut skipped = 0;
+        let mut total = 0;
+        for trial in 0..200 {
+            let scale = 10f64.powf(-5.0 + 4.0 * g.uniform());
+            let a = Matrix6::from_fn(|_, _| g.normal() * scale);
+            let mut cov = a * a.transpose();
+            if trial % 10 == 0 {
+                cov[(0, 4)] += scale * scale * 3.0; // not symmetric / not PSD
+            }
+            let cov = PoseCovariance { cov };
+            let mode = RadiusMode::FromCovariance {
+                sigma_factor: 3.0,
+                min_radius_px: 4.0,
+                max_radius_px: 16.0,
+                keypoint_sigma_px: if trial % 3 == 0 { 0.0 } else { 1.0 },
+            };
+            let rule = RadiusRule::new(&mode, &cov);
+            for _ in 0..50 {
+                let ray = cam
+                    .unproject(&Vector2::new(g.uniform() * 1280.0, g.uniform() * 720.0))
+                    .expect("ray");
+                let pc = ray * (0.5 + 19.5 * g.uniform());
+                let (_, jac) = cam.project_with_jacobian(&pc).expect("proj");
+                let want = mode.radius_px(|| {
+                    pixel_covariance_blocks(
+                        &pc,
+                        &jac,
+                        &rule.s_tt,
+                        &rule.s_tw,
+                        &rule.s_ww,
+                        mode.keypoint_sigma_px().powi(2),
+                    )
+                });
+                let got = rule.radius_px(&pc, &jac);
+                assert_eq!(
+                    got.to_bits(),
+                    want.to_bits(),
+                    "trial {trial}: {got} vs {want}"
+                );
+                total += 1;
+                if let Some((a, b, c, t, _)) = rule.floor {
+                    let p2 = pc.norm_squared();
+                    let bound =
+                        jac.norm_squared() * (a + 2.0 * b * p2.sqrt() + c * p2) + rule.kp_var;
+                    skipped += usize::from(bound * (1.0 + 1e-6) < t);
+                }
+            }
+        }
+        assert!(
+            skipped > total / 10 && skipped < total,
+            "{skipped} of {total}"
+        );
+        // Fixed radii never take the shortcut.
+        let fixed = RadiusRule::new(
+            &RadiusMode::Fixed { radius_px: 2.0 },
+            &PoseCovariance {
+                cov: Matrix6::zeros(),
+            },
+        );
+        assert!(fixed.floor.is_none());
+        // The precomputed trigonometry is the same function.
+        for k in 0..100 {
+            let ca = -1.0 + 0.02 * f64::from(k);
+            for b in [0.0, 0.1, 0.35, 1.0, 3.0, 3.2] {
+                assert_eq!(
+                    cos_widened(ca, b).to_bits(),
+                    cos_widened_with(ca, b, b.cos(), b.sin()).to_bits()
+                );
+            }
+        }
     }
 
     #[test]
