@@ -437,9 +437,16 @@ impl Grid {
 
     /// Cell of a point centre (clamped into the grid; centres are inside by construction).
     fn cell_of(&self, x: f32, y: f32) -> usize {
+        let (cx, cy) = self.cell_xy(x, y);
+        cy * self.cols + cx
+    }
+
+    /// Column and row of [`Grid::cell_of`].
+    #[inline]
+    fn cell_xy(&self, x: f32, y: f32) -> (usize, usize) {
         let cx = (floor_f32((x - self.x0) * self.inv_cell).max(0.0) as usize).min(self.cols - 1);
         let cy = (floor_f32((y - self.y0) * self.inv_cell).max(0.0) as usize).min(self.rows - 1);
-        cy * self.cols + cx
+        (cx, cy)
     }
 
     /// Sort key of a feature: its cell, clamped into the grid (only the visiting order).
@@ -1166,8 +1173,9 @@ impl Matcher {
             }
             // Pass 2: the reference reaches a pair only through its cell tests (they pass for
             // nearly every hit), then the own-circle flag.
-            let c = grid.cell_of(px, py);
-            let (cx, cy) = ((c % grid.cols) as u32, (c / grid.cols) as u32);
+            let (cxu, cyu) = grid.cell_xy(px, py);
+            let c = cyu * grid.cols + cxu;
+            let (cx, cy) = (cxu as u32, cyu as u32);
             self.cand_slot.clear();
             self.cand_own.clear();
             for &s in self.hits.get(..n_hits).unwrap_or(&[]) {
