@@ -32,7 +32,7 @@ MAX_DISTANCE_SQ = 358 * 358
 
 def run_rust(out, reps):
     env = dict(os.environ)
-    env.setdefault("CARGO_TARGET_DIR", "/work/targets/detect")
+    env.setdefault("CARGO_TARGET_DIR", "/var/cache/mapdelta/target-detect")
     cmd = ["cargo", "bench", "-p", "mapdelta-detect", "--bench", "detect_bench", "--", out, str(reps)]
     print("+", " ".join(cmd), file=sys.stderr)
     subprocess.run(cmd, check=True, env=env, cwd=os.path.join(os.path.dirname(__file__), ".."))
@@ -139,6 +139,10 @@ def main():
         print("  chain stages (CPU ms): " + ", ".join(f"{k} {v['cpu'] / 1e3:.2f}" for k, v in cs.items())
               + f"; projection+matching {chain_core:.2f}, + refinement + regions {chain_all:.2f}; "
               f"detect_frame CPU {st['chain']['cpu'] / 1e3:.2f} (wall {st['chain']['wall'] / 1e3:.2f})")
+        if "second_match_reference" in cs:
+            print(f"  straightforward matcher (same results, checked): first pass "
+                  f"{cs['first_match_subset_reference']['cpu'] / 1e3:.2f} ms, second pass "
+                  f"{cs['second_match_reference']['cpu'] / 1e3:.2f} ms (CPU)")
         print(f"  chain result: precision {p_d:.4f} recall {r_d:.4f} ({n_d} matches); pose error "
               f"{[round(x, 4) for x in s['pose_error_reported']]} -> {[round(x, 4) for x in s['pose_error_final']]} "
               f"(m, deg; {s['refine_outcome']})")
