@@ -193,19 +193,65 @@ impl RadiusRule {
         }
     }
 
-    /// Same value as `mode.radius_px(|| pixel covariance)`.
+    /// The floor, if the bound proves that the radius is at it.
     #[inline]
-    fn radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
-        if let Some((a, b, c, t, floor)) = self.floor {
-            let p2 = pc.norm_squared();
-            let bound = jac.norm_squared() * (a + 2.0 * b * p2.sqrt() + c * p2) + self.kp_var;
-            if bound * (1.0 + 1e-6) < t {
-                return floor;
-            }
-        }
+    fn floor_radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> Option<f32> {
+        let (a, b, c, t, floor) = self.floor?;
+        let p2 = pc.norm_squared();
+        let bound = jac.norm_squared() * (a + 2.0 * b * p2.sqrt() + c * p2) + self.kp_var;
+        (bound * (1.0 + 1e-6) < t).then_some(floor)
+    }
+
+    /// `mode.radius_px(|| pixel covariance)`, computed in full.
+    #[inline]
+    fn full_radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
         self.mode.radius_px(|| {
             pixel_covariance_blocks(pc, jac, &self.s_tt, &self.s_tw, &self.s_ww, self.kp_var)
         })
+    }
+
+    /// Same value as `mode.radius_px(|| pixel covariance)`.
+    #[cfg(test)]
+    fn radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
+        self.floor_radius_px(pc, jac)
+            .unwrap_or_else(|| self.full_radius_px(pc, jac))
+    }
+}
+
+/// Applies a [`RadiusRule`] to a stream of points, and stops trying the floor shortcut once it
+/// clearly does not pay (fewer than a quarter of the first 256 points at the floor, e.g. the
+/// first pass with a CDGNSS prior): the bound then only costs time. The radius is the same
+/// either way.
+struct RadiusStream<'a> {
+    rule: &'a RadiusRule,
+    try_floor: bool,
+    tried: u32,
+    hits: u32,
+}
+
+impl<'a> RadiusStream<'a> {
+    fn new(rule: &'a RadiusRule) -> RadiusStream<'a> {
+        RadiusStream {
+            rule,
+            try_floor: rule.floor.is_some(),
+            tried: 0,
+            hits: 0,
+        }
+    }
+
+    #[inline]
+    fn radius_px(&mut self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
+        if self.try_floor {
+            self.tried += 1;
+            if let Some(r) = self.rule.floor_radius_px(pc, jac) {
+                self.hits += 1;
+                return r;
+            }
+            if self.tried >= 256 && self.hits < self.tried / 4 {
+                self.try_floor = false;
+            }
+        }
+        self.rule.full_radius_px(pc, jac)
     }
 }
 
@@ -530,6 +576,7 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
         1.0 + cfg.distance_slack_ratio,
     );
     let radius_rule = RadiusRule::new(&cfg.radius, cov);
+    let mut radii = RadiusStream::new(&radius_rule);
     // `cos(slack)` and `sin(slack)` once, not per point.
     let (cos_slack, sin_slack) = (slack.cos(), slack.sin());
     let mut out = Projection::default();
@@ -580,7 +627,7 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
                 out.stats.outside_image += 1;
                 continue;
             }
-            let radius_px = radius_rule.radius_px(&pc, &jac);
+            let radius_px = radii.radius_px(&pc, &jac);
             out.points.push(ProjectedPoint {
                 map_index: i,
                 pixel_px: [px.x as f32, px.y as f32],
@@ -613,6 +660,7 @@ pub fn reproject<D: AsRef<[u8]>>(
     let (w, h) = (f64::from(camera.width_px()), f64::from(camera.height_px()));
     let m = cfg.margin_px;
     let radius_rule = RadiusRule::new(&cfg.radius, cov);
+    let mut radii = RadiusStream::new(&radius_rule);
     let mut out = Projection {
         points: Vec::with_capacity(previous.points.len()),
         stats: ProjectionStats {
@@ -642,7 +690,7 @@ pub fn reproject<D: AsRef<[u8]>>(
             out.stats.outside_image += 1;
             continue;
         }
-        let radius_px = radius_rule.radius_px(&pc, &jac);
+        let radius_px = radii.radius_px(&pc, &jac);
         out.points.push(ProjectedPoint {
             map_index: prev.map_index,
             pixel_px: [px.x as f32, px.y as f32],
@@ -834,7 +882,8 @@ mod tests {
                 keypoint_sigma_px: if trial % 3 == 0 { 0.0 } else { 1.0 },
             };
             let rule = RadiusRule::new(&mode, &cov);
-            for _ in 0..50 {
+            let mut stream = RadiusStream::new(&rule);
+            for _ in 0..300 {
                 let ray = cam
                     .unproject(&Vector2::new(g.uniform() * 1280.0, g.uniform() * 720.0))
                     .expect("ray");
@@ -851,6 +900,7 @@ mod tests {
                     )
                 });
                 let got = rule.radius_px(&pc, &jac);
+                assert_eq!(stream.radius_px(&pc, &jac).to_bits(), want.to_bits());
                 assert_eq!(
                     got.to_bits(),
                     want.to_bits(),
