@@ -3,7 +3,9 @@
 //! `bench_sift IMAGE [--threads N] [--reps N] [--width W --height H] [--max-features N]`
 //!
 //! `--width/--height` resize the decoded image first (e.g. 3840x2160 from a 1280x720 frame).
-//! The reported peak memory is the process's `VmHWM` (Linux).
+//! The reported peak memory is the process's `VmHWM` (Linux); `digest` is an FNV-1a hash of
+//! every keypoint, descriptor byte and response of the last run (equal digests = identical
+//! output, e.g. before and after a speed change).
 
 use std::path::Path;
 use std::time::Instant;
@@ -27,6 +29,23 @@ fn cpu_s() -> f64 {
     let f: Vec<&str> = rest.split_whitespace().collect();
     let ticks = |i: usize| f.get(i).and_then(|v| v.parse::<f64>().ok()).unwrap_or(0.0);
     (ticks(11) + ticks(12)) / 100.0
+}
+
+/// FNV-1a 64 over the bit patterns of all keypoints, descriptors and responses.
+fn digest(f: &mapdelta_sift::Features) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut eat = |bytes: &[u8]| {
+        for &b in bytes {
+            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    };
+    for ((k, d), r) in f.keypoints.iter().zip(&f.descriptors).zip(&f.responses) {
+        for v in [k.x_px, k.y_px, k.scale_px, k.orientation_rad, *r] {
+            eat(&v.to_bits().to_le_bytes());
+        }
+        eat(d);
+    }
+    h
 }
 
 fn main() -> Result<(), String> {
@@ -54,6 +73,7 @@ fn main() -> Result<(), String> {
     let mut times = Vec::new();
     let mut cpu = Vec::new();
     let mut n = 0;
+    let mut hash = 0;
     for _ in 0..reps {
         let c = cpu_s();
         let t = Instant::now();
@@ -61,15 +81,17 @@ fn main() -> Result<(), String> {
         times.push(t.elapsed().as_secs_f64());
         cpu.push(cpu_s() - c);
         n = f.len();
+        hash = digest(&f);
     }
     times.sort_by(f64::total_cmp);
     cpu.sort_by(f64::total_cmp);
     println!(
-        "{{\"impl\":\"mapdelta-sift\",\"width\":{},\"height\":{},\"threads\":{},\"features\":{},\"median_s\":{:.4},\"min_s\":{:.4},\"cpu_s\":{:.3},\"peak_rss_mib\":{:.1}}}",
+        "{{\"impl\":\"mapdelta-sift\",\"width\":{},\"height\":{},\"threads\":{},\"features\":{},\"digest\":\"{:016x}\",\"median_s\":{:.4},\"min_s\":{:.4},\"cpu_s\":{:.3},\"peak_rss_mib\":{:.1}}}",
         img.width(),
         img.height(),
         threads,
         n,
+        hash,
         times[times.len() / 2],
         times[0],
         cpu[cpu.len() / 2],

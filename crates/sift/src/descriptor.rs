@@ -4,7 +4,7 @@
 
 use std::f64::consts::PI;
 
-use crate::fastmath::{expn, fast_atan2_f, fast_expn, fast_sqrt_f};
+use crate::fastmath::{expn, expn_lookup, expn_split, fast_atan2_f, fast_expn, fast_sqrt_f};
 use crate::Normalization;
 
 /// Orientation bins of the descriptor.
@@ -43,25 +43,40 @@ impl GradView<'_> {
     }
 }
 
-/// `floor` of a finite float as an integer, without a libm call (VLFeat's `vl_floor_f`).
+/// `floor` of `x` as an integer-valued float, exact for `|x| < 2^22` (the rounding of
+/// `x + 1.5 * 2^23` to an integer, corrected by one when it rounded up). Branch-free and free of
+/// float-to-int conversions, so loops using it vectorise. Larger magnitudes give a value of the
+/// same sign and at least 2^21 in magnitude (callers only compare those against small bins);
+/// NaN stays NaN.
 #[inline]
-pub(crate) fn floor_i32(x: f32) -> i32 {
-    let t = x as i32;
-    if (t as f32) > x {
-        t - 1
+pub(crate) fn floor_f32(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23
+    let r = (x + MAGIC) - MAGIC;
+    if r > x {
+        r - 1.0
     } else {
-        t
+        r
     }
 }
 
-/// `floor` of a finite double as an integer (VLFeat's `vl_floor_d`).
+/// An integer-valued float in `[0, 2^23)` as an integer, through its mantissa bits (exact;
+/// vectorises, unlike the saturating `as` cast).
 #[inline]
-fn floor_i64(x: f64) -> i64 {
-    let t = x as i64;
-    if (t as f64) > x {
-        t - 1
+fn small_index(v: f32) -> u32 {
+    const TWO_23: f32 = 8_388_608.0;
+    (v + TWO_23).to_bits() - TWO_23.to_bits()
+}
+
+/// `floor` of `x` as an integer-valued double, exact for `|x| < 2^51` (as [`floor_f32`], with
+/// `1.5 * 2^52`); NaN stays NaN.
+#[inline]
+fn floor_f64(x: f64) -> f64 {
+    const MAGIC: f64 = 6_755_399_441_055_744.0; // 1.5 * 2^52
+    let r = (x + MAGIC) - MAGIC;
+    if r > x {
+        r - 1.0
     } else {
-        t
+        r
     }
 }
 
@@ -160,26 +175,55 @@ pub(crate) fn orientations(
     let mut hist = [0f64; NBINS];
     let lim = (big_w * big_w) as f64 + 0.6;
     let den = 2.0 * sigmaw * sigmaw;
+    let (xs_lo, xs_hi) = ((-big_w).max(-xi), big_w.min(w - 1 - xi));
+    if xs_lo > xs_hi {
+        return 0;
+    }
+    let px0 = (xi + xs_lo) as usize;
+    let npx = (xs_hi - xs_lo + 1) as usize;
+    let n = NBINS as i64;
+    let mut s = OrientSamples::default();
     for ys in (-big_w).max(-yi)..=big_w.min(h - 1 - yi) {
         let row = level.row((yi + ys) as usize);
         let dy = (yi + ys) as f64 - k.y;
-        for xs in (-big_w).max(-xi)..=big_w.min(w - 1 - xi) {
-            let dx = (xi + xs) as f64 - k.x;
-            let r2 = dx * dx + dy * dy;
-            if r2 >= lim {
-                continue;
+        let Some(seg) = row.get(2 * px0..2 * (px0 + npx)) else {
+            // a row outside the gradient rows held: none of its samples is used
+            continue;
+        };
+        for (ci, cg) in seg.chunks(2 * CHUNK).enumerate() {
+            let cn = (cg.len() / 2).min(CHUNK);
+            let cg = &cg[..2 * cn];
+            let (r2s, args, bins, rbins) = (
+                &mut s.r2[..cn],
+                &mut s.arg[..cn],
+                &mut s.bin[..cn],
+                &mut s.rbin[..cn],
+            );
+            // element-wise (vectorisable): distance, window argument, bin position
+            let x_first = (xi + xs_lo) as i32 + (ci * CHUNK) as i32;
+            for i in 0..cn {
+                let dx = (x_first + i as i32) as f64 - k.x;
+                let r2 = dx * dx + dy * dy;
+                let fbin = NBINS as f64 * cg[2 * i + 1] as f64 / (2.0 * PI);
+                let bin = floor_f64(fbin - 0.5);
+                r2s[i] = r2;
+                args[i] = r2 / den;
+                bins[i] = bin;
+                rbins[i] = fbin - bin - 0.5;
             }
-            let px = 2 * (xi + xs) as usize;
-            let (Some(&m), Some(&ang)) = (row.get(px), row.get(px + 1)) else {
-                continue;
-            };
-            let wgt = fast_expn(table, r2 / den);
-            let fbin = NBINS as f64 * ang as f64 / (2.0 * PI);
-            let bin = floor_i64(fbin - 0.5);
-            let rbin = fbin - bin as f64 - 0.5;
-            let n = NBINS as i64;
-            hist[((bin + n) % n) as usize] += (1.0 - rbin) * m as f64 * wgt;
-            hist[((bin + 1) % n) as usize] += rbin * m as f64 * wgt;
+            // accumulation in sample order
+            for i in 0..cn {
+                if s.r2[i] >= lim {
+                    continue;
+                }
+                let m = cg[2 * i] as f64;
+                let wgt = fast_expn(table, s.arg[i]);
+                // fbin is in [0, 36]: bin in [-1, 35] (a NaN would give 0, as VLFeat's `vl_floor_d`)
+                let bin = s.bin[i] as i64;
+                let rbin = s.rbin[i];
+                hist[((bin + n) % n) as usize] += (1.0 - rbin) * m * wgt;
+                hist[((bin + 1) % n) as usize] += rbin * m * wgt;
+            }
         }
     }
     for _ in 0..6 {
@@ -208,6 +252,75 @@ pub(crate) fn orientations(
         }
     }
     n
+}
+
+/// Samples of one row handled per pass of the descriptor loop.
+const CHUNK: usize = 32;
+/// Values per row of the padded (6 x 6 x 8) descriptor grid.
+const PAD_Y: usize = NBO * (NBP + 2);
+
+/// Per-sample quantities of up to [`CHUNK`] orientation samples.
+struct OrientSamples {
+    /// Squared distance to the keypoint.
+    r2: [f64; CHUNK],
+    /// Gaussian window argument `r2 / (2 sigmaw^2)`.
+    arg: [f64; CHUNK],
+    /// `floor(fbin - 0.5)` and the fractional part `fbin - bin - 0.5`.
+    bin: [f64; CHUNK],
+    rbin: [f64; CHUNK],
+}
+
+impl Default for OrientSamples {
+    fn default() -> Self {
+        Self {
+            r2: [0.0; CHUNK],
+            arg: [0.0; CHUNK],
+            bin: [0.0; CHUNK],
+            rbin: [0.0; CHUNK],
+        }
+    }
+}
+
+/// Per-sample quantities of up to [`CHUNK`] descriptor samples (structure of arrays, so that
+/// their computation vectorises).
+struct Samples {
+    /// Offset of the sample's first (lowest x, y bin) cell in the padded grid, -1 when the
+    /// sample reaches no bin.
+    cell: [i32; CHUNK],
+    /// Lower orientation bin (`0..=8`, taken modulo 8).
+    t0: [u32; CHUNK],
+    /// [`expn_split`] of the Gaussian window argument.
+    ei: [u64; CHUNK],
+    er: [f64; CHUNK],
+    eok: [bool; CHUNK],
+    /// Gradient magnitude.
+    m: [f32; CHUNK],
+    /// Trilinear weights of the lower and upper x, y and orientation bins.
+    wx0: [f32; CHUNK],
+    wx1: [f32; CHUNK],
+    wy0: [f32; CHUNK],
+    wy1: [f32; CHUNK],
+    wt0: [f32; CHUNK],
+    wt1: [f32; CHUNK],
+}
+
+impl Default for Samples {
+    fn default() -> Self {
+        Self {
+            cell: [-1; CHUNK],
+            t0: [0; CHUNK],
+            ei: [0; CHUNK],
+            er: [0.0; CHUNK],
+            eok: [false; CHUNK],
+            m: [0.0; CHUNK],
+            wx0: [0.0; CHUNK],
+            wx1: [0.0; CHUNK],
+            wy0: [0.0; CHUNK],
+            wy1: [0.0; CHUNK],
+            wt0: [0.0; CHUNK],
+            wt1: [0.0; CHUNK],
+        }
+    }
 }
 
 /// L2-normalises in place (VLFeat's `normalize_histogram`), returns the norm used.
@@ -255,6 +368,8 @@ pub(crate) fn raw_descriptor(
         .map(|dxi| ((xi + dxi) as f64 - k.x) as f32)
         .collect();
     let two_pi = (2.0 * PI) as f32;
+    let mut scratch = Samples::default();
+    let mut hist = [0f32; PAD_Y * (NBP + 2)];
     // Multiplying by the double reciprocal instead of dividing changes the double result by at
     // most one ulp, which survives the rounding to f32 only with probability ~2^-29.
     let inv_sbp = 1.0 / sbp;
@@ -295,58 +410,112 @@ pub(crate) fn raw_descriptor(
             continue;
         }
         let (j0, j1) = (j0 as usize, j1 as usize);
-        for (j, &dx) in dxs.iter().enumerate().take(j1 + 1).skip(j0) {
-            let nx = ((ct0 * dx as f64 + sdy) * inv_sbp) as f32;
-            let ny = ((-st0 * dx as f64 + cdy) * inv_sbp) as f32;
-            let binx = floor_i32((nx as f64 - 0.5) as f32);
-            let biny = floor_i32((ny as f64 - 0.5) as f32);
-            if binx < -half - 1 || binx >= half || biny < -half - 1 || biny >= half {
-                continue;
+        let px0 = (xi + x_lo) as usize + j0;
+        let (Some(seg_dx), Some(seg_g)) =
+            (dxs.get(j0..=j1), row.get(2 * px0..2 * (px0 + j1 - j0 + 1)))
+        else {
+            // a row outside the gradient rows held: no sample of it reaches a bin
+            continue;
+        };
+        for (cdx, cg) in seg_dx.chunks(CHUNK).zip(seg_g.chunks(2 * CHUNK)) {
+            let s = &mut scratch;
+            let n = cdx.len().min(CHUNK);
+            let (cdx, cg) = (&cdx[..n], &cg[..2 * n]);
+            let (cell, t0s, ei, er, eok) = (
+                &mut s.cell[..n],
+                &mut s.t0[..n],
+                &mut s.ei[..n],
+                &mut s.er[..n],
+                &mut s.eok[..n],
+            );
+            let (wx0, wx1, wy0, wy1, wt0, wt1, m) = (
+                &mut s.wx0[..n],
+                &mut s.wx1[..n],
+                &mut s.wy0[..n],
+                &mut s.wy1[..n],
+                &mut s.wt0[..n],
+                &mut s.wt1[..n],
+                &mut s.m[..n],
+            );
+            // element-wise per-sample arithmetic (vectorisable, bit-identical per lane);
+            // integer bins are kept as integer-valued floats (`floor_f32`) and turned into
+            // indices through their mantissa bits, which avoids the saturating scalar casts
+            for i in 0..n {
+                let dx = cdx[i];
+                let nx = ((ct0 * dx as f64 + sdy) * inv_sbp) as f32;
+                let ny = ((-st0 * dx as f64 + cdy) * inv_sbp) as f32;
+                let binx = floor_f32((nx as f64 - 0.5) as f32);
+                let biny = floor_f32((ny as f64 - 0.5) as f32);
+                // angle and angle0 are both in [0, 2 pi]
+                let mut theta = (cg[2 * i + 1] as f64 - angle0) as f32;
+                theta = if theta > two_pi {
+                    theta - two_pi
+                } else {
+                    theta
+                };
+                theta = if theta < 0.0 { theta + two_pi } else { theta };
+                let nt = (theta as f64 * nt_scale) as f32;
+                // nt >= 0: truncation is floor
+                let bint = floor_f32(nt);
+                let rbinx = (nx as f64 - (binx as f64 + 0.5)) as f32;
+                let rbiny = (ny as f64 - (biny as f64 + 0.5)) as f32;
+                let rbint = nt - bint;
+                // bins -3..=1 reach the 4 x 4 grid (a NaN fails too); the padded grid has
+                // bins -3..=2, so every such sample writes its 2 x 2 cells without a test
+                let inside = (-3.0..2.0).contains(&binx) && (-3.0..2.0).contains(&biny);
+                let cx = small_index((binx + 3.0).clamp(0.0, 4.0));
+                let cy = small_index((biny + 3.0).clamp(0.0, 4.0));
+                cell[i] = if inside {
+                    (PAD_Y as u32 * cy + NBO as u32 * cx) as i32
+                } else {
+                    -1
+                };
+                t0s[i] = small_index(bint.clamp(0.0, 8.0));
+                let (xi_, xr, xok) = expn_split((nx * nx + ny * ny) as f64 * inv_win_den);
+                ei[i] = xi_;
+                er[i] = xr;
+                eok[i] = xok;
+                m[i] = cg[2 * i];
+                wx0[i] = (1.0 - rbinx).abs();
+                wx1[i] = (0.0 - rbinx).abs();
+                wy0[i] = (1.0 - rbiny).abs();
+                wy1[i] = (0.0 - rbiny).abs();
+                wt0[i] = (1.0 - rbint).abs();
+                wt1[i] = (0.0 - rbint).abs();
             }
-            let px = (xi + x_lo) as usize + j;
-            let (Some(&m), Some(&angle)) = (row.get(2 * px), row.get(2 * px + 1)) else {
-                continue;
-            };
-            // angle and angle0 are both in [0, 2 pi]
-            let mut theta = (angle as f64 - angle0) as f32;
-            if theta > two_pi {
-                theta -= two_pi;
-            }
-            if theta < 0.0 {
-                theta += two_pi;
-            }
-            let nt = (theta as f64 * nt_scale) as f32;
-            let win = fast_expn(table, (nx * nx + ny * ny) as f64 * inv_win_den) as f32;
-            let bint = nt as i32;
-            let rbinx = (nx as f64 - (binx as f64 + 0.5)) as f32;
-            let rbiny = (ny as f64 - (biny as f64 + 0.5)) as f32;
-            let rbint = nt - bint as f32;
-            let ax = [(1.0 - rbinx).abs(), (0.0 - rbinx).abs()];
-            let ay = [(1.0 - rbiny).abs(), (0.0 - rbiny).abs()];
-            let at = [(1.0 - rbint).abs(), (0.0 - rbint).abs()];
-            let t0 = (bint as usize) % NBO;
-            let t1 = (bint as usize + 1) % NBO;
-            let wm = win * m;
-            for (dbx, &axv) in ax.iter().enumerate() {
-                let bx = binx + dbx as i32;
-                if bx < -half || bx >= half {
+            // accumulation, in sample order (the order of every bin's sum is VLFeat's)
+            for i in 0..n {
+                let Ok(base) = usize::try_from(s.cell[i]) else {
                     continue;
-                }
-                let wx = wm * axv;
-                for (dby, &ayv) in ay.iter().enumerate() {
-                    let by = biny + dby as i32;
-                    if by < -half || by >= half {
-                        continue;
-                    }
-                    let wxy = wx * ayv;
-                    let base = NBO * (bx + half) as usize + NBO * NBP * (by + half) as usize;
-                    if let Some(cell) = descr.get_mut(base..base + NBO) {
-                        cell[t0] += wxy * at[0];
-                        cell[t1] += wxy * at[1];
-                    }
-                }
+                };
+                let Some(h) = hist.get_mut(base..base + PAD_Y + 2 * NBO) else {
+                    continue;
+                };
+                let win = expn_lookup(table, s.ei[i], s.er[i], s.eok[i]) as f32;
+                let t0 = s.t0[i] as usize % NBO;
+                let t1 = (t0 + 1) % NBO;
+                let (at0, at1) = (s.wt0[i], s.wt1[i]);
+                let wm = win * s.m[i];
+                let wx = wm * s.wx0[i];
+                let wxy = wx * s.wy0[i];
+                h[t0] += wxy * at0;
+                h[t1] += wxy * at1;
+                let wxy = wx * s.wy1[i];
+                h[PAD_Y + t0] += wxy * at0;
+                h[PAD_Y + t1] += wxy * at1;
+                let wx = wm * s.wx1[i];
+                let wxy = wx * s.wy0[i];
+                h[NBO + t0] += wxy * at0;
+                h[NBO + t1] += wxy * at1;
+                let wxy = wx * s.wy1[i];
+                h[PAD_Y + NBO + t0] += wxy * at0;
+                h[PAD_Y + NBO + t1] += wxy * at1;
             }
         }
+    }
+    for (by, out_row) in descr.chunks_exact_mut(NBO * NBP).enumerate() {
+        let src = PAD_Y * (by + 1) + NBO;
+        out_row.copy_from_slice(&hist[src..src + NBO * NBP]);
     }
     normalize_l2(descr);
     for v in descr.iter_mut() {
@@ -466,10 +635,54 @@ mod tests {
     }
 
     #[test]
+    fn floor_f32_is_floor() {
+        let mut v = -5000.0f32;
+        while v < 5000.0 {
+            for x in [v, f32::from_bits(v.to_bits() + 1), -v] {
+                assert_eq!(floor_f32(x), x.floor(), "x={x}");
+            }
+            v += 0.173;
+        }
+        for x in [
+            -2.5f32,
+            -0.5,
+            -0.0,
+            0.0,
+            0.5,
+            1.0 - f32::EPSILON,
+            4194303.5,
+            -4194303.5,
+        ] {
+            assert_eq!(floor_f32(x), x.floor(), "x={x}");
+        }
+        // large magnitudes keep their sign and are far outside any bin range
+        for x in [1e7f32, 3e9, f32::MAX, f32::INFINITY] {
+            assert!(floor_f32(x) >= 2_097_152.0, "x={x}");
+            assert!(floor_f32(-x) <= -2_097_152.0, "x={x}");
+        }
+        assert!(floor_f32(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn small_index_is_the_integer() {
+        for k in 0..100_000u32 {
+            assert_eq!(small_index(k as f32), k);
+        }
+        assert_eq!(small_index(8_388_607.0), 8_388_607);
+    }
+
+    #[test]
     fn floors() {
-        for v in [-2.5f32, -2.0, -0.1, 0.0, 0.3, 1.0, 7.9] {
-            assert_eq!(floor_i32(v), v.floor() as i32);
-            assert_eq!(floor_i64(v as f64), (v as f64).floor() as i64);
+        let mut v = -40.0f64;
+        while v < 40.0 {
+            for x in [v, f64::from_bits(v.to_bits() + 1), -v] {
+                assert_eq!(floor_f64(x), x.floor(), "x={x}");
+            }
+            v += 0.0173;
+        }
+        assert!(floor_f64(f64::NAN).is_nan());
+        for v in [-2.5f32, -2.0, -0.1, -0.0, 0.0, 0.3, 1.0, 7.9, 35.5, -1.0e6] {
+            assert_eq!(floor_f64(v as f64), (v as f64).floor());
         }
     }
 }

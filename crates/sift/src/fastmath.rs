@@ -35,6 +35,36 @@ pub(crate) fn fast_expn(table: &[f64; EXPN_SZ + 1], x: f64) -> f64 {
     a + r * (b - a)
 }
 
+/// The table-free part of [`fast_expn`], branch-free so that loops over it vectorise:
+/// `(i, r, in_range)` with `fast_expn(t, x) == expn_lookup(t, i, r, in_range)` bit for bit.
+#[inline]
+pub(crate) fn expn_split(x: f64) -> (u64, f64, bool) {
+    const TWO_52: f64 = 4_503_599_627_370_496.0;
+    let in_range = !(x.is_nan() || x > EXPN_MAX);
+    // NaN -> 0 (`f64::max` returns the other operand); then xs in [0, 256] when in range
+    let xs = x.max(0.0) * (EXPN_SZ as f64 / EXPN_MAX);
+    let xs = xs.min(EXPN_SZ as f64);
+    // xs >= 0: floor by adding 2^52 (exact for xs < 2^52), integer from the mantissa bits
+    let t = xs + TWO_52;
+    let t = if t - TWO_52 > xs { t - 1.0 } else { t };
+    let i = t.to_bits() - TWO_52.to_bits();
+    let r = xs - (t - TWO_52);
+    (i, r, in_range)
+}
+
+/// The table part of [`fast_expn`] for the output of [`expn_split`].
+#[inline]
+pub(crate) fn expn_lookup(table: &[f64; EXPN_SZ + 1], i: u64, r: f64, in_range: bool) -> f64 {
+    let i = (i as usize).min(EXPN_SZ);
+    let a = table[i];
+    let b = table[(i + 1).min(EXPN_SZ)];
+    if in_range {
+        a + r * (b - a)
+    } else {
+        0.0
+    }
+}
+
 /// The shared `exp(-x)` table.
 #[inline]
 pub(crate) fn expn() -> &'static [f64; EXPN_SZ + 1] {
@@ -120,6 +150,32 @@ mod tests {
         }
         assert_eq!(fast_expn(t, 30.0), 0.0);
         assert_eq!(fast_expn(t, f64::NAN), 0.0);
+    }
+
+    #[test]
+    fn split_expn_is_bit_identical() {
+        let t = expn();
+        let mut xs: Vec<f64> = (0..200_000).map(|k| k as f64 * 1.37e-4).collect();
+        xs.extend((0..2000).map(|k| k as f64 * (25.0 / 256.0)));
+        xs.extend([
+            -1.0,
+            -0.0,
+            0.0,
+            24.999_999,
+            25.0,
+            25.000_001,
+            1e300,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NAN,
+            f64::MIN_POSITIVE,
+        ]);
+        for x in xs {
+            let (i, r, ok) = expn_split(x);
+            let a = fast_expn(t, x);
+            let b = expn_lookup(t, i, r, ok);
+            assert_eq!(a.to_bits(), b.to_bits(), "x={x}");
+        }
     }
 
     #[test]

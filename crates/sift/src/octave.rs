@@ -267,6 +267,9 @@ fn smallest_f32_at_least(t: f64) -> f32 {
     f
 }
 
+/// Pixels tested together for the DoG threshold in the extremum scan.
+const SCAN_BLOCK: usize = 16;
+
 /// Scans rows `y0..y1` for 3x3x3 extrema (VLFeat's `CHECK_NEIGHBORS`).
 fn find_candidates(d: &DogView<'_>, y0: usize, y1: usize, w: usize, peak: f64) -> Vec<Candidate> {
     let thr = smallest_f32_at_least(0.8 * peak);
@@ -281,47 +284,63 @@ fn find_candidates(d: &DogView<'_>, y0: usize, y1: usize, w: usize, peak: f64) -
         else {
             continue;
         };
-        for x in 1..w - 1 {
-            let v = g2[x] - g1[x];
-            let is_max = v >= thr;
-            let is_min = v <= neg_thr;
-            if !(is_max || is_min) {
-                continue;
-            }
-            // the 3x3x3 neighbourhood from the four Gaussian levels' rows y-1..=y+1
-            let rows3 = |l: usize| -> Option<[&[f32]; 3]> {
-                let g = d.g.get(l)?;
-                Some([
-                    g.get((r - 1) * w..r * w)?,
-                    g.get(r * w..(r + 1) * w)?,
-                    g.get((r + 1) * w..(r + 2) * w)?,
-                ])
-            };
-            let (Some(l0), Some(l1), Some(l2), Some(l3)) = (rows3(0), rows3(1), rows3(2), rows3(3))
-            else {
-                continue;
-            };
-            let levels = [l0, l1, l2, l3];
-            let mut ok = true;
-            'n: for ds in 0..3usize {
-                let (lo, hi) = (&levels[ds], &levels[ds + 1]);
-                for dy in 0..3usize {
-                    let (a_row, b_row) = (lo[dy], hi[dy]);
-                    for xx in x - 1..=x + 1 {
-                        if ds == 1 && dy == 1 && xx == x {
-                            continue;
-                        }
-                        let n = b_row[xx] - a_row[xx];
-                        let beats = if is_max { v > n } else { v < n };
-                        if !beats {
-                            ok = false;
-                            break 'n;
+        // most pixels fail the threshold: test blocks of them branch-free (vectorised) and
+        // visit only the blocks that hold a pixel beyond it, in scan order
+        let mut x0 = 1;
+        while x0 < w - 1 {
+            let x1 = (x0 + SCAN_BLOCK).min(w - 1);
+            let hit = g1[x0..x1]
+                .iter()
+                .zip(&g2[x0..x1])
+                .fold(false, |h, (&a, &b)| {
+                    let v = b - a;
+                    h | (v >= thr) | (v <= neg_thr)
+                });
+            let xs = x0..if hit { x1 } else { x0 };
+            x0 = x1;
+            for x in xs {
+                let v = g2[x] - g1[x];
+                let is_max = v >= thr;
+                let is_min = v <= neg_thr;
+                if !(is_max || is_min) {
+                    continue;
+                }
+                // the 3x3x3 neighbourhood from the four Gaussian levels' rows y-1..=y+1
+                let rows3 = |l: usize| -> Option<[&[f32]; 3]> {
+                    let g = d.g.get(l)?;
+                    Some([
+                        g.get((r - 1) * w..r * w)?,
+                        g.get(r * w..(r + 1) * w)?,
+                        g.get((r + 1) * w..(r + 2) * w)?,
+                    ])
+                };
+                let (Some(l0), Some(l1), Some(l2), Some(l3)) =
+                    (rows3(0), rows3(1), rows3(2), rows3(3))
+                else {
+                    continue;
+                };
+                let levels = [l0, l1, l2, l3];
+                let mut ok = true;
+                'n: for ds in 0..3usize {
+                    let (lo, hi) = (&levels[ds], &levels[ds + 1]);
+                    for dy in 0..3usize {
+                        let (a_row, b_row) = (lo[dy], hi[dy]);
+                        for xx in x - 1..=x + 1 {
+                            if ds == 1 && dy == 1 && xx == x {
+                                continue;
+                            }
+                            let n = b_row[xx] - a_row[xx];
+                            let beats = if is_max { v > n } else { v < n };
+                            if !beats {
+                                ok = false;
+                                break 'n;
+                            }
                         }
                     }
                 }
-            }
-            if ok {
-                out.push(Candidate { x, y });
+                if ok {
+                    out.push(Candidate { x, y });
+                }
             }
         }
     }
