@@ -4,7 +4,7 @@
 
 use std::f64::consts::PI;
 
-use crate::fastmath::{expn, expn_lookup, expn_split, fast_atan2_f, fast_expn, fast_sqrt_f};
+use crate::fastmath::{expn, expn_lookup, expn_split, fast_atan2_f, fast_sqrt_f};
 use crate::Normalization;
 
 /// Orientation bins of the descriptor.
@@ -193,9 +193,11 @@ pub(crate) fn orientations(
         for (ci, cg) in seg.chunks(2 * CHUNK).enumerate() {
             let cn = (cg.len() / 2).min(CHUNK);
             let cg = &cg[..2 * cn];
-            let (r2s, args, bins, rbins) = (
+            let (r2s, ei, er, eok, bins, rbins) = (
                 &mut s.r2[..cn],
-                &mut s.arg[..cn],
+                &mut s.ei[..cn],
+                &mut s.er[..cn],
+                &mut s.eok[..cn],
                 &mut s.bin[..cn],
                 &mut s.rbin[..cn],
             );
@@ -207,7 +209,7 @@ pub(crate) fn orientations(
                 let fbin = NBINS as f64 * cg[2 * i + 1] as f64 / (2.0 * PI);
                 let bin = floor_f64(fbin - 0.5);
                 r2s[i] = r2;
-                args[i] = r2 / den;
+                (ei[i], er[i], eok[i]) = expn_split(r2 / den);
                 bins[i] = bin;
                 rbins[i] = fbin - bin - 0.5;
             }
@@ -217,7 +219,7 @@ pub(crate) fn orientations(
                     continue;
                 }
                 let m = cg[2 * i] as f64;
-                let wgt = fast_expn(table, s.arg[i]);
+                let wgt = expn_lookup(table, s.ei[i], s.er[i], s.eok[i]);
                 // fbin is in [0, 36]: bin in [-1, 35] (a NaN would give 0, as VLFeat's `vl_floor_d`)
                 let bin = s.bin[i] as i64;
                 let rbin = s.rbin[i];
@@ -263,8 +265,10 @@ const PAD_Y: usize = NBO * (NBP + 2);
 struct OrientSamples {
     /// Squared distance to the keypoint.
     r2: [f64; CHUNK],
-    /// Gaussian window argument `r2 / (2 sigmaw^2)`.
-    arg: [f64; CHUNK],
+    /// [`expn_split`] of the Gaussian window argument `r2 / (2 sigmaw^2)`.
+    ei: [u64; CHUNK],
+    er: [f64; CHUNK],
+    eok: [bool; CHUNK],
     /// `floor(fbin - 0.5)` and the fractional part `fbin - bin - 0.5`.
     bin: [f64; CHUNK],
     rbin: [f64; CHUNK],
@@ -274,7 +278,9 @@ impl Default for OrientSamples {
     fn default() -> Self {
         Self {
             r2: [0.0; CHUNK],
-            arg: [0.0; CHUNK],
+            ei: [0; CHUNK],
+            er: [0.0; CHUNK],
+            eok: [false; CHUNK],
             bin: [0.0; CHUNK],
             rbin: [0.0; CHUNK],
         }

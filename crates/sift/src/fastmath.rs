@@ -20,8 +20,9 @@ fn expn_table() -> &'static [f64; EXPN_SZ + 1] {
     })
 }
 
-/// `exp(-x)` for `x >= 0` by linear interpolation in a 257-entry table (VLFeat's `fast_expn`).
-#[inline]
+/// `exp(-x)` for `x >= 0` by linear interpolation in a 257-entry table (VLFeat's `fast_expn`);
+/// the reference for [`expn_split`] + [`expn_lookup`], which the loops use.
+#[cfg(test)]
 pub(crate) fn fast_expn(table: &[f64; EXPN_SZ + 1], x: f64) -> f64 {
     if x.is_nan() || x > EXPN_MAX {
         return 0.0;
@@ -35,7 +36,8 @@ pub(crate) fn fast_expn(table: &[f64; EXPN_SZ + 1], x: f64) -> f64 {
     a + r * (b - a)
 }
 
-/// The table-free part of [`fast_expn`], branch-free so that loops over it vectorise:
+/// The table-free part of VLFeat's `fast_expn` (`exp(-x)` for `x >= 0` by linear
+/// interpolation in a 257-entry table), branch-free so that loops over it vectorise:
 /// `(i, r, in_range)` with `fast_expn(t, x) == expn_lookup(t, i, r, in_range)` bit for bit.
 #[inline]
 pub(crate) fn expn_split(x: f64) -> (u64, f64, bool) {
@@ -52,7 +54,7 @@ pub(crate) fn expn_split(x: f64) -> (u64, f64, bool) {
     (i, r, in_range)
 }
 
-/// The table part of [`fast_expn`] for the output of [`expn_split`].
+/// The table part of VLFeat's `fast_expn` for the output of [`expn_split`].
 #[inline]
 pub(crate) fn expn_lookup(table: &[f64; EXPN_SZ + 1], i: u64, r: f64, in_range: bool) -> f64 {
     let i = (i as usize).min(EXPN_SZ);

@@ -43,6 +43,40 @@ fn rows_per_task(rows: usize, threads: usize) -> usize {
     (rows / (threads * 4).max(1)).max(1)
 }
 
+/// Output values accumulated in registers at a time by [`accumulate`].
+const BLOCK: usize = 32;
+
+/// `out[x] = sum_j taps[j] * src_j[x]`, the taps summed in order from 0.0 (VLFeat's order),
+/// where `src(j, x0, len)` is `src_j[x0..x0 + len]`. Works on blocks of [`BLOCK`] outputs so
+/// that the partial sums stay in registers across taps instead of going through memory.
+#[inline]
+fn accumulate<'a>(out: &mut [f32], taps: &[f32], src: impl Fn(usize, usize, usize) -> &'a [f32]) {
+    let n = out.len();
+    let mut blocks = out.chunks_exact_mut(BLOCK);
+    for (bi, o) in blocks.by_ref().enumerate() {
+        let x0 = bi * BLOCK;
+        let mut acc = [0f32; BLOCK];
+        for (j, &c) in taps.iter().enumerate() {
+            let s = src(j, x0, BLOCK);
+            for (a, &v) in acc.iter_mut().zip(s) {
+                *a += v * c;
+            }
+        }
+        o.copy_from_slice(&acc);
+    }
+    let rest = blocks.into_remainder();
+    if !rest.is_empty() {
+        let x0 = n - rest.len();
+        let len = rest.len();
+        rest.fill(0.0);
+        for (j, &c) in taps.iter().enumerate() {
+            for (o, &v) in rest.iter_mut().zip(src(j, x0, len)) {
+                *o += v * c;
+            }
+        }
+    }
+}
+
 /// Vertical pass: `dst[r] = sum_k taps[k] * src[clamp(r + k - radius)]`, rows clamped to the band.
 pub(crate) fn vertical(
     src: &[f32],
@@ -63,14 +97,10 @@ pub(crate) fn vertical(
         .for_each(|(ci, out_rows)| {
             for (ri, out) in out_rows.chunks_exact_mut(w).enumerate() {
                 let r = ci * chunk + ri;
-                out.fill(0.0);
-                for (j, &c) in k.taps.iter().enumerate() {
+                accumulate(out, &k.taps, |j, x0, len| {
                     let rr = (r + j).saturating_sub(k.radius).min(rows - 1);
-                    let s = &src[rr * w..rr * w + w];
-                    for (o, &v) in out.iter_mut().zip(s) {
-                        *o += v * c;
-                    }
-                }
+                    &src[rr * w + x0..rr * w + x0 + len]
+                });
             }
         });
 }
@@ -100,13 +130,8 @@ pub(crate) fn horizontal(
                 pad[..rad].fill(first);
                 pad[rad..rad + w].copy_from_slice(inp);
                 pad[rad + w..].fill(last);
-                out.fill(0.0);
-                for (j, &c) in k.taps.iter().enumerate() {
-                    let s = &pad[j..j + w];
-                    for (o, &v) in out.iter_mut().zip(s) {
-                        *o += v * c;
-                    }
-                }
+                let pad = &pad;
+                accumulate(out, &k.taps, |j, x0, len| &pad[j + x0..j + x0 + len]);
             }
         });
 }
