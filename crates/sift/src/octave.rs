@@ -280,10 +280,22 @@ fn find_candidates(d: &DogView<'_>, y0: usize, y1: usize, w: usize, peak: f64) -
         if r == 0 {
             continue;
         }
-        let (Some(g1), Some(g2)) = (d.g[1].get(r * w..r * w + w), d.g[2].get(r * w..r * w + w))
+        // rows y-1..=y+1 of the four Gaussian levels (a row without both neighbours in the
+        // band has no candidate)
+        let rows3 = |l: usize| -> Option<[&[f32]; 3]> {
+            let g = d.g.get(l)?;
+            Some([
+                g.get((r - 1) * w..r * w)?,
+                g.get(r * w..(r + 1) * w)?,
+                g.get((r + 1) * w..(r + 2) * w)?,
+            ])
+        };
+        let (Some(l0), Some(l1), Some(l2), Some(l3)) = (rows3(0), rows3(1), rows3(2), rows3(3))
         else {
             continue;
         };
+        let levels = [l0, l1, l2, l3];
+        let (g1, g2) = (levels[1][1], levels[2][1]);
         // most pixels fail the threshold: test blocks of them branch-free (vectorised) and
         // visit only the blocks that hold a pixel beyond it, in scan order
         let mut x0 = 1;
@@ -296,55 +308,67 @@ fn find_candidates(d: &DogView<'_>, y0: usize, y1: usize, w: usize, peak: f64) -
                     let v = b - a;
                     h | (v >= thr) | (v <= neg_thr)
                 });
-            let xs = x0..if hit { x1 } else { x0 };
-            x0 = x1;
-            for x in xs {
-                let v = g2[x] - g1[x];
-                let is_max = v >= thr;
-                let is_min = v <= neg_thr;
-                if !(is_max || is_min) {
-                    continue;
-                }
-                // the 3x3x3 neighbourhood from the four Gaussian levels' rows y-1..=y+1
-                let rows3 = |l: usize| -> Option<[&[f32]; 3]> {
-                    let g = d.g.get(l)?;
-                    Some([
-                        g.get((r - 1) * w..r * w)?,
-                        g.get(r * w..(r + 1) * w)?,
-                        g.get((r + 1) * w..(r + 2) * w)?,
-                    ])
-                };
-                let (Some(l0), Some(l1), Some(l2), Some(l3)) =
-                    (rows3(0), rows3(1), rows3(2), rows3(3))
-                else {
-                    continue;
-                };
-                let levels = [l0, l1, l2, l3];
-                let mut ok = true;
-                'n: for ds in 0..3usize {
-                    let (lo, hi) = (&levels[ds], &levels[ds + 1]);
-                    for dy in 0..3usize {
-                        let (a_row, b_row) = (lo[dy], hi[dy]);
-                        for xx in x - 1..=x + 1 {
-                            if ds == 1 && dy == 1 && xx == x {
-                                continue;
-                            }
-                            let n = b_row[xx] - a_row[xx];
-                            let beats = if is_max { v > n } else { v < n };
-                            if !beats {
-                                ok = false;
-                                break 'n;
-                            }
-                        }
+            if hit {
+                let flags = extrema_in_block(&levels, x0, x1, thr, neg_thr);
+                for (k, &f) in flags.iter().enumerate().take(x1 - x0) {
+                    if f {
+                        out.push(Candidate { x: x0 + k, y });
                     }
                 }
-                if ok {
-                    out.push(Candidate { x, y });
-                }
             }
+            x0 = x1;
         }
     }
     out
+}
+
+/// For columns `x0..x1` (`1 <= x0`, `x1 <= w - 1`, at most [`SCAN_BLOCK`]) of the middle row:
+/// whether the DoG value is a strict maximum `>= thr` or a strict minimum `<= neg_thr` of its
+/// 26 neighbours. Every comparison is evaluated (no early exit) so that the loop has no
+/// data-dependent branches; the DoG values are the same `b - a` differences as VLFeat's.
+#[allow(clippy::needless_range_loop)]
+fn extrema_in_block<'a>(
+    levels: &[[&'a [f32]; 3]; 4],
+    x0: usize,
+    x1: usize,
+    thr: f32,
+    neg_thr: f32,
+) -> [bool; SCAN_BLOCK] {
+    let mut flags = [false; SCAN_BLOCK];
+    let len = x1 - x0;
+    // the 12 rows restricted to columns x0-1..x1+1: sample k has its neighbours at k..=k+2
+    let mut rows: [[&'a [f32]; 3]; 4] = [[&[]; 3]; 4];
+    for (dst, src) in rows.iter_mut().zip(levels) {
+        for (d, s) in dst.iter_mut().zip(src) {
+            match s.get(x0 - 1..x1 + 1) {
+                Some(v) => *d = v,
+                None => return flags,
+            }
+        }
+    }
+    for (k, f) in flags.iter_mut().enumerate().take(len) {
+        let v = rows[2][1][k + 1] - rows[1][1][k + 1];
+        let is_max = v >= thr;
+        let is_min = v <= neg_thr;
+        let mut gt = true;
+        let mut lt = true;
+        for ds in 0..3 {
+            for dy in 0..3 {
+                let (lo, hi) = (rows[ds][dy], rows[ds + 1][dy]);
+                for dx in 0..3 {
+                    if ds == 1 && dy == 1 && dx == 1 {
+                        continue;
+                    }
+                    let n = hi[k + dx] - lo[k + dx];
+                    gt &= v > n;
+                    lt &= v < n;
+                }
+            }
+        }
+        // a maximum candidate is judged as a maximum only (as VLFeat's branch does)
+        *f = if is_max { gt } else { is_min && lt };
+    }
+    flags
 }
 
 /// VLFeat's refinement: up to 5 Newton steps that may move the keypoint by one pixel, then the
