@@ -246,6 +246,21 @@ impl View {
     pub fn is_empty(&self) -> bool {
         self.pixels_px.is_empty()
     }
+
+    /// Number of unmatched features inside `bbox_px` (`[x_min, y_min, x_max, y_max]`, max
+    /// exclusive).
+    pub fn unmatched_in(&self, bbox_px: &[f32; 4]) -> usize {
+        self.pixels_px
+            .iter()
+            .zip(&self.matched)
+            .filter(|(p, &m)| {
+                !m && p[0] >= bbox_px[0]
+                    && p[0] < bbox_px[2]
+                    && p[1] >= bbox_px[1]
+                    && p[1] < bbox_px[3]
+            })
+            .count()
+    }
 }
 
 /// An unmatched feature triangulated from two views.

@@ -8,6 +8,7 @@ use anyhow::Context as _;
 use mapdelta_map::Map;
 use mapdelta_mav::RigConfig;
 use mapdelta_pipeline::eval::{score, GroundTruth};
+use mapdelta_pipeline::labels::LabellerSetup;
 use mapdelta_pipeline::runner::{replay_flight, PipelineParts, RunStats, Speed};
 use mapdelta_pipeline::sink::{read_detections, JsonlSink};
 use mapdelta_pipeline::{Detector, FlightDir, PipelineConfig};
@@ -60,12 +61,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             .with_context(|| format!("creating the annotation directory {}", dir.display()))?;
     }
     let sink = JsonlSink::create(&args.out).context("creating the detections file")?;
+    let config_dir = args
+        .config
+        .as_deref()
+        .and_then(|p| p.parent())
+        .map(std::path::Path::to_path_buf)
+        .unwrap_or_default();
+    let labeller = LabellerSetup::load(&cfg.classify, &config_dir)
+        .context("loading the classifier and the map-update policy ([classify])")?
+        .map(Arc::new);
     let detector = Detector::new(map, rig.camera.clone(), &cfg);
     let parts = PipelineParts {
         detector: Arc::new(detector),
         rig: Arc::new(rig),
         cfg,
         annotate_dir: args.annotate.clone(),
+        labeller,
     };
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)

@@ -94,7 +94,22 @@ fn replay(map: &Path, flight: &str, speed: &str, out_dir: &Path, annotate: bool)
     let gt = GroundTruth::from_file(&flight_dir.join("ground_truth.json")).expect("ground truth");
     let dets = read_detections(&out).expect("detections");
     for d in &dets {
-        assert!(d.label.is_none() && d.label_confidence.is_none());
+        // The classify stage labels every region and decides on its track.
+        assert!(d.label.as_deref().is_some_and(|l| !l.is_empty()), "{d:?}");
+        assert!(
+            d.label_confidence.is_some_and(|c| c > 0.0 && c <= 1.0),
+            "{d:?}"
+        );
+        let action = d
+            .map_update
+            .as_ref()
+            .and_then(|m| m["action"].as_str())
+            .unwrap_or_default();
+        assert!(
+            ["update", "no_update", "pending"].contains(&action),
+            "{d:?}"
+        );
+        assert!(d.track_id.is_some() && d.position_enu_m.is_some(), "{d:?}");
         assert!(d.bbox[0] < d.bbox[2] && d.bbox[1] < d.bbox[3], "{d:?}");
         assert!(
             d.bbox[0] >= 0.0 && d.bbox[2] <= 1280.0 && d.bbox[3] <= 720.0,

@@ -47,6 +47,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         rig.camera.clone(),
         &cfg,
     ));
+    let cfg_dir = cfg_path.parent().unwrap_or(Path::new(".")).to_path_buf();
+    let labeller =
+        mapdelta_pipeline::labels::LabellerSetup::load(&cfg.classify, &cfg_dir)?.map(Arc::new);
     let rt = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
@@ -62,6 +65,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             rig: rig.clone(),
             cfg: cfg.clone(),
             annotate_dir: None,
+            labeller: labeller.clone(),
         };
         let summary = rt.block_on(replay_flight(
             &f,
@@ -90,7 +94,17 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 r.refine_rmse_px.map(|v| (v * 100.0).round() / 100.0),
                 r.regions
                     .iter()
-                    .map(|x| (x.bbox_px.map(|v| v.round() as i32), x.features, (x.score * 1000.0).round() / 1000.0))
+                    .map(|x| {
+                        (
+                            x.bbox_px.map(|v| v.round() as i32),
+                            x.features,
+                            (x.score * 1000.0).round() / 1000.0,
+                            x.label.clone().unwrap_or_default(),
+                            x.label_confidence.map(|c| (c * 100.0).round() / 100.0),
+                            x.track_id,
+                            x.map_update.as_ref().map(|d| d.action),
+                        )
+                    })
                     .collect::<Vec<_>>(),
                 g.map(|g| g.objects.iter().map(|o| (o.bbox, o.ignore)).collect::<Vec<_>>()),
                 fs.map(|x| (x.tp, x.fp, x.fn_, x.best_iou.clone())),

@@ -587,6 +587,8 @@ pub struct PipelineConfig {
     pub regions: RegionsSection,
     /// Multi-view change test.
     pub parallax: ParallaxSection,
+    /// Classification and the map-update decision.
+    pub classify: crate::labels::ClassifySection,
 }
 
 impl PipelineConfig {

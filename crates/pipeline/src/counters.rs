@@ -212,6 +212,8 @@ pub enum Stage {
     Regions,
     /// Multi-view test against the neighbouring frames (triangulation, objects).
     Parallax,
+    /// Classification of the regions' crops and the map-update decision.
+    Classify,
     /// Annotated PNG.
     Annotate,
     /// Whole compute job.
@@ -220,7 +222,7 @@ pub enum Stage {
 
 impl Stage {
     /// Every stage, in pipeline order.
-    pub const ALL: [Stage; 12] = [
+    pub const ALL: [Stage; 13] = [
         Stage::Pair,
         Stage::Queue,
         Stage::Decode,
@@ -231,6 +233,7 @@ impl Stage {
         Stage::SecondPass,
         Stage::Regions,
         Stage::Parallax,
+        Stage::Classify,
         Stage::Annotate,
         Stage::Compute,
     ];
@@ -248,6 +251,7 @@ impl Stage {
             Stage::SecondPass => "second_pass",
             Stage::Regions => "regions",
             Stage::Parallax => "parallax",
+            Stage::Classify => "classify",
             Stage::Annotate => "annotate",
             Stage::Compute => "compute",
         }

@@ -291,6 +291,9 @@ mod tests {
             matches: 0,
             stage_ms: BTreeMap::new(),
             position_enu_m: None,
+            seeds: None,
+            track_id: None,
+            map_update: None,
         }
     }
 

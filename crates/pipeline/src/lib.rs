@@ -7,6 +7,8 @@
 //! - [`stages`]: the compute stages as plain functions (decode, extract, project + match,
 //!   regions, annotate).
 //! - [`mailbox`]: the hand-off with the overload policy (newest frame wins).
+//! - [`labels`]: the classify stage (MobileNet on tract), change tracks and the map-update
+//!   decision.
 //! - [`multiview`]: holds each frame until its successor is processed, then replaces its
 //!   regions by the multi-view test's objects.
 //! - [`runner`]: tasks, bounded channels, the named compute pool, telemetry sharing, replay.
@@ -18,6 +20,7 @@
 pub mod config;
 pub mod counters;
 pub mod eval;
+pub mod labels;
 pub mod mailbox;
 pub mod multiview;
 pub mod runner;

@@ -16,6 +16,7 @@ use mapdelta_detect::parallax::{find_objects, View};
 use mapdelta_detect::ProjectedPoint;
 
 use crate::counters::{micros, Stage};
+use crate::labels::Labeller;
 use crate::sink::{FrameResult, RegionOut};
 use crate::stages::{draw_boxes, Detector};
 
@@ -28,7 +29,7 @@ pub struct HeldFrame {
     pub view: View,
     /// Its final projection of the map.
     pub projection: Vec<ProjectedPoint>,
-    /// The decoded image, kept only when annotated PNGs are written.
+    /// The decoded image, kept when regions are classified or annotated PNGs written.
     pub rgb: Option<RgbImage>,
 }
 
@@ -52,11 +53,12 @@ impl ParallaxWindow {
         &mut self,
         det: &Detector<D>,
         frame: HeldFrame,
+        labeller: Option<&mut Labeller>,
         annotate_dir: Option<&Path>,
     ) -> Option<FrameResult> {
         let out = self.pending.take().map(|held| {
             let next = Some((&frame.view, frame.time_us()));
-            self.finish(det, held, next, annotate_dir)
+            self.finish(det, held, next, labeller, annotate_dir)
         });
         self.pending = Some(frame);
         out
@@ -66,10 +68,11 @@ impl ParallaxWindow {
     pub fn flush<D: AsRef<[u8]>>(
         &mut self,
         det: &Detector<D>,
+        labeller: Option<&mut Labeller>,
         annotate_dir: Option<&Path>,
     ) -> Option<FrameResult> {
         let held = self.pending.take()?;
-        Some(self.finish(det, held, None, annotate_dir))
+        Some(self.finish(det, held, None, labeller, annotate_dir))
     }
 
     fn finish<D: AsRef<[u8]>>(
@@ -77,6 +80,7 @@ impl ParallaxWindow {
         det: &Detector<D>,
         held: HeldFrame,
         next: Option<(&View, u64)>,
+        labeller: Option<&mut Labeller>,
         annotate_dir: Option<&Path>,
     ) -> FrameResult {
         let HeldFrame {
@@ -123,12 +127,16 @@ impl ParallaxWindow {
                         .map(|o| {
                             let b = o.bbox_px;
                             let area = ((b[2] - b[0]) * (b[3] - b[1])).max(1.0);
+                            let features = view.unmatched_in(&b);
                             RegionOut {
-                                bbox_px: b,
-                                features: o.seeds,
-                                score: o.score,
-                                density: o.seeds as f32 * 1000.0 / area,
                                 position_enu_m: Some(o.center_world_m),
+                                seeds: Some(o.seeds),
+                                ..RegionOut::new(
+                                    b,
+                                    features,
+                                    o.score,
+                                    features as f32 * 1000.0 / area,
+                                )
                             }
                         })
                         .collect();
@@ -141,6 +149,11 @@ impl ParallaxWindow {
             }
         }
         result.times.add(Stage::Parallax, micros(t.elapsed()));
+        if let (Some(l), Some(rgb)) = (labeller, rgb.as_ref()) {
+            let t = Instant::now();
+            l.label(rgb, &mut result.regions);
+            result.times.add(Stage::Classify, micros(t.elapsed()));
+        }
         if let (Some(dir), Some(mut rgb)) = (annotate_dir, rgb) {
             let t = Instant::now();
             let boxes: Vec<[f32; 4]> = result.regions.iter().map(|r| r.bbox_px).collect();

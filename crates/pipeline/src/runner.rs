@@ -34,6 +34,7 @@ use crate::config::{OverloadPolicy, PipelineConfig};
 use crate::counters::{
     micros, CounterSnapshot, Counters, DropReason, Stage, StageStats, StageTimes,
 };
+use crate::labels::{Labeller, LabellerSetup};
 use crate::mailbox::{Mailbox, PutOutcome};
 use crate::multiview::{HeldFrame, ParallaxWindow};
 use crate::sink::{DetectionSink, FrameResult, RegionOut, SinkError};
@@ -58,6 +59,9 @@ pub enum PipelineError {
     /// SIFT options were refused.
     #[error("SIFT: {0}")]
     Sift(String),
+    /// The classifier or the map-update policy could not be loaded.
+    #[error("classifier: {0}")]
+    Classify(String),
     /// A compute job panicked (a bug: reported, the pipeline stops).
     #[error("a compute job panicked on frame {seq}")]
     Panicked {
@@ -236,6 +240,9 @@ pub struct PipelineParts<D: AsRef<[u8]>> {
     pub cfg: PipelineConfig,
     /// Write annotated PNGs here.
     pub annotate_dir: Option<PathBuf>,
+    /// The classify stage (`None`: regions stay unlabelled). Load it with
+    /// [`LabellerSetup::load`] before starting, so a bad model fails at start.
+    pub labeller: Option<Arc<LabellerSetup>>,
 }
 
 /// Counters and stage times of a run (shared, readable while it runs).
@@ -251,6 +258,7 @@ fn compute_job<D: AsRef<[u8]>>(
     det: &Detector<D>,
     extractor: &mut Extractor,
     job: Job,
+    labeller: Option<&mut Labeller>,
     annotate_dir: Option<&std::path::Path>,
     require_size: bool,
 ) -> Result<Computed, FrameDrop> {
@@ -284,15 +292,24 @@ fn compute_job<D: AsRef<[u8]>>(
         &features,
         &mut times,
     )?;
-    let regions = &outcome.regions;
     let hold = det.parallax.is_some();
+    let mut regions: Vec<RegionOut> = outcome
+        .regions
+        .iter()
+        .map(|r| RegionOut::new(r.bbox_px, r.feature_count, r.score, r.density))
+        .collect();
     let mut annotated = None;
     let mut keep_rgb = None;
-    if let Some(dir) = annotate_dir {
-        if hold {
-            // Drawn when the multi-view stage has the final regions.
+    if hold {
+        // Classified and drawn when the multi-view stage has the final regions.
+        if annotate_dir.is_some() || labeller.is_some() {
             keep_rgb = Some(decoded.rgb);
-        } else {
+        }
+    } else {
+        if let Some(l) = labeller {
+            times.time(Stage::Classify, || l.label(&decoded.rgb, &mut regions));
+        }
+        if let Some(dir) = annotate_dir {
             let boxes: Vec<[f32; 4]> = regions.iter().map(|r| r.bbox_px).collect();
             let path = dir.join(format!("{:04}.png", frame.seq));
             let mut rgb = decoded.rgb;
@@ -331,16 +348,7 @@ fn compute_job<D: AsRef<[u8]>>(
             .map(|r| r.reprojection_rmse_px)
             .filter(|v| v.is_finite()),
         camera_center_enu_m: [center.x, center.y, center.z],
-        regions: regions
-            .iter()
-            .map(|r| RegionOut {
-                bbox_px: r.bbox_px,
-                features: r.feature_count,
-                score: r.score,
-                density: r.density,
-                position_enu_m: None,
-            })
-            .collect(),
+        regions,
         times,
         annotated,
     };
@@ -440,8 +448,19 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
     };
 
     // Compute workers.
+    let mut labellers = Vec::with_capacity(workers);
+    for _ in 0..workers {
+        labellers.push(match &parts.labeller {
+            Some(setup) => Some(
+                setup
+                    .labeller()
+                    .map_err(|e| PipelineError::Classify(e.to_string()))?,
+            ),
+            None => None,
+        });
+    }
     let mut worker_tasks = Vec::new();
-    for mut extractor in extractors {
+    for (mut extractor, mut labeller) in extractors.into_iter().zip(labellers) {
         let mailbox = mailbox.clone();
         let pool = pool.clone();
         let det = parts.detector.clone();
@@ -464,24 +483,26 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
                                 &det,
                                 &mut extractor,
                                 job,
+                                labeller.as_mut(),
                                 annotate.as_deref(),
                                 require_size,
                             ) {
                                 Err(d) => Some(Err(d)),
                                 Ok(Computed::Done(res)) => Some(Ok(res)),
-                                Ok(Computed::Held(held)) => {
-                                    window.push(&det, *held, annotate.as_deref()).map(Ok)
-                                }
+                                Ok(Computed::Held(held)) => window
+                                    .push(&det, *held, labeller.as_mut(), annotate.as_deref())
+                                    .map(Ok),
                             }
                         });
-                        (extractor, window, r)
+                        (extractor, window, labeller, r)
                     })
                     .await;
-                let Some((ex, w, r)) = out else {
+                let Some((ex, w, l, r)) = out else {
                     return Err(PipelineError::Panicked { seq });
                 };
                 extractor = ex;
                 window = w;
+                labeller = l;
                 if let Some(r) = r {
                     // A held frame leaves with the next frame's job: give it its own span.
                     let span = match &r {
@@ -497,7 +518,7 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
             let det2 = det.clone();
             let annotate2 = annotate.clone();
             let out = pool
-                .run(move || window.flush(&det2, annotate2.as_deref()))
+                .run(move || window.flush(&det2, labeller.as_mut(), annotate2.as_deref()))
                 .await;
             if let Some(Some(res)) = out {
                 let span = tracing::info_span!("frame", seq = res.seq);

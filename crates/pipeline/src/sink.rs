@@ -24,6 +24,34 @@ pub struct RegionOut {
     pub density: f32,
     /// Estimated 3D position of the change (multi-view test), world ENU metres.
     pub position_enu_m: Option<[f64; 3]>,
+    /// Features in front of the map that make up the region (multi-view test).
+    pub seeds: Option<usize>,
+    /// Top-1 class of the region's crop (classify stage).
+    pub label: Option<String>,
+    /// Its softmax probability.
+    pub label_confidence: Option<f32>,
+    /// The change track the region belongs to (same object over frames).
+    pub track_id: Option<u32>,
+    /// The map-update decision on that track's evidence so far.
+    pub map_update: Option<mapdelta_classify::MapUpdateDecision>,
+}
+
+impl RegionOut {
+    /// A region with only its geometry and counts (no multi-view, no labels yet).
+    pub fn new(bbox_px: [f32; 4], features: usize, score: f32, density: f32) -> Self {
+        Self {
+            bbox_px,
+            features,
+            score,
+            density,
+            position_enu_m: None,
+            seeds: None,
+            label: None,
+            label_confidence: None,
+            track_id: None,
+            map_update: None,
+        }
+    }
 }
 
 /// Everything the pipeline learned about one processed frame.
@@ -103,6 +131,16 @@ pub struct DetectionRecord {
     /// the map origin; absent for single-frame regions.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub position_enu_m: Option<[f64; 3]>,
+    /// Features in front of the map behind the region (multi-view test).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seeds: Option<usize>,
+    /// Change track id (the same object over frames).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub track_id: Option<u32>,
+    /// Map-update decision: `{"action": "update"|"no_update"|"pending", "reason": {"kind":
+    /// ..., ...}, "frames_observed": n, "min_frames_observed": m}`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub map_update: Option<serde_json::Value>,
 }
 
 fn snake<T: Serialize>(v: &T) -> String {
@@ -134,8 +172,8 @@ impl FrameResult {
                 bbox: r.bbox_px,
                 features: r.features,
                 score: r.score,
-                label: None,
-                label_confidence: None,
+                label: r.label.clone(),
+                label_confidence: r.label_confidence,
                 density: r.density,
                 pose_source: snake(&self.pose_source),
                 altitude_source: snake(&self.altitude_source),
@@ -143,6 +181,12 @@ impl FrameResult {
                 matches: self.matches,
                 stage_ms: stage_ms.clone(),
                 position_enu_m: r.position_enu_m,
+                seeds: r.seeds,
+                track_id: r.track_id,
+                map_update: r
+                    .map_update
+                    .as_ref()
+                    .and_then(|d| serde_json::to_value(d).ok()),
             })
             .collect()
     }
@@ -274,11 +318,8 @@ mod tests {
             refine_rmse_px: Some(1.2),
             camera_center_enu_m: [1.0, 2.0, 3.0],
             regions: vec![RegionOut {
-                bbox_px: [10.0, 20.0, 30.5, 40.0],
-                features: 25,
-                score: 0.995,
-                density: 1.5,
                 position_enu_m: Some([0.9, -0.5, 0.2]),
+                ..RegionOut::new([10.0, 20.0, 30.5, 40.0], 25, 0.995, 1.5)
             }],
             times,
             annotated: None,

@@ -1,0 +1,237 @@
+//! The classify stage: each change region's crop goes through the ImageNet classifier
+//! (`mapdelta-classify`, tract), the region joins a change track (same object over frames, by
+//! its 3D position when the multi-view test gave one), and the map-update policy decides on
+//! the track's accumulated evidence.
+//!
+//! Invariants: the model and the policy are loaded and checked when the pipeline starts (a
+//! missing or wrong model is an error then, not at the first frame); each compute worker owns
+//! its [`Labeller`] (tract plans are not shared); a region without a 3D position starts a
+//! track of its own (it cannot be recognised again).
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use image::RgbImage;
+use mapdelta_classify::{
+    ChangeTrack, Classifier, ClassifierConfig, CompiledPolicy, MapUpdatePolicy, PixelBox,
+};
+use serde::{Deserialize, Serialize};
+
+use crate::sink::RegionOut;
+
+/// `[classify]` of the pipeline config.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ClassifySection {
+    /// Classify each region and decide on map updates (false: `label` stays null).
+    pub enabled: bool,
+    /// Classifier config (`models/mobilenet_v2_imagenet1k_v1.toml` shape); relative to the
+    /// pipeline config's folder. Absent: the checkout's `models/` MobileNetV2.
+    pub classifier: Option<PathBuf>,
+    /// Map-update policy (`config/map_update_policy.toml` shape); relative to the pipeline
+    /// config's folder. Absent: the checkout's `config/map_update_policy.toml`.
+    pub policy: Option<PathBuf>,
+    /// Regions whose 3D positions are closer than this belong to the same change track, metres.
+    pub track_radius_m: f64,
+}
+
+impl Default for ClassifySection {
+    fn default() -> Self {
+        Self {
+            enabled: true,
+            classifier: None,
+            policy: None,
+            track_radius_m: 0.5,
+        }
+    }
+}
+
+/// Why the classify stage could not start.
+#[derive(Debug, thiserror::Error)]
+pub enum LabelError {
+    /// The classifier config, model, labels or policy were refused.
+    #[error(transparent)]
+    Classify(#[from] mapdelta_classify::ClassifyError),
+    /// A bad value in `[classify]`.
+    #[error("[classify] {field}: {reason}")]
+    Invalid {
+        /// The key.
+        field: &'static str,
+        /// What is wrong.
+        reason: String,
+    },
+}
+
+/// What every worker's [`Labeller`] is built from: the checked classifier config and the
+/// compiled policy. Building it loads the model once (so a bad model fails at start); that
+/// classifier goes to the first worker.
+#[derive(Debug)]
+pub struct LabellerSetup {
+    config: ClassifierConfig,
+    policy: Arc<CompiledPolicy>,
+    track_radius_m: f64,
+    first: std::sync::Mutex<Option<Classifier>>,
+}
+
+impl LabellerSetup {
+    /// Loads the classifier and the policy named by `section` (relative paths from
+    /// `config_dir`, the pipeline config file's folder); `Ok(None)` when disabled.
+    pub fn load(section: &ClassifySection, config_dir: &Path) -> Result<Option<Self>, LabelError> {
+        if !section.enabled {
+            return Ok(None);
+        }
+        if !(section.track_radius_m.is_finite() && section.track_radius_m > 0.0) {
+            return Err(LabelError::Invalid {
+                field: "track_radius_m",
+                reason: format!("{} must be finite and > 0", section.track_radius_m),
+            });
+        }
+        let resolve = |p: &PathBuf| {
+            if p.is_relative() {
+                config_dir.join(p)
+            } else {
+                p.clone()
+            }
+        };
+        let config = match &section.classifier {
+            Some(p) => ClassifierConfig::from_toml_file(&resolve(p))?,
+            None => ClassifierConfig::mobilenet_v2(&ClassifierConfig::workspace_models_dir()),
+        };
+        let policy_path = section
+            .policy
+            .as_ref()
+            .map(resolve)
+            .unwrap_or_else(MapUpdatePolicy::workspace_default_path);
+        let classifier = Classifier::load(config.clone())?;
+        let policy = MapUpdatePolicy::from_toml_file(&policy_path)?
+            .compile(classifier.num_classes(), &policy_path)?;
+        Ok(Some(Self {
+            config,
+            policy: Arc::new(policy),
+            track_radius_m: section.track_radius_m,
+            first: std::sync::Mutex::new(Some(classifier)),
+        }))
+    }
+
+    /// A labeller for one compute worker (the first gets the classifier loaded at start).
+    pub fn labeller(&self) -> Result<Labeller, LabelError> {
+        let reuse = self.first.lock().ok().and_then(|mut g| g.take());
+        let classifier = match reuse {
+            Some(c) => c,
+            None => Classifier::load(self.config.clone())?,
+        };
+        Ok(Labeller {
+            classifier,
+            policy: self.policy.clone(),
+            track_radius_m: self.track_radius_m,
+            tracks: Vec::new(),
+        })
+    }
+}
+
+#[derive(Debug)]
+struct Track {
+    id: u32,
+    position_enu_m: Option<[f64; 3]>,
+    evidence: ChangeTrack,
+}
+
+/// A worker's classifier, the policy and the change tracks it has seen.
+#[derive(Debug)]
+pub struct Labeller {
+    classifier: Classifier,
+    policy: Arc<CompiledPolicy>,
+    track_radius_m: f64,
+    tracks: Vec<Track>,
+}
+
+/// Tracks kept at most (the oldest are forgotten first).
+const MAX_TRACKS: usize = 256;
+
+impl Labeller {
+    /// Classifies every region of one frame (`rgb`, the decoded frame) and fills `label`,
+    /// `label_confidence`, `track_id` and `map_update`. A classifier failure leaves the labels
+    /// empty and is logged (the detection itself is kept).
+    pub fn label(&mut self, rgb: &RgbImage, regions: &mut [RegionOut]) {
+        if regions.is_empty() {
+            return;
+        }
+        let mut crops = Vec::with_capacity(regions.len());
+        for r in regions.iter() {
+            let b = r.bbox_px;
+            let region = PixelBox {
+                x_min_px: f64::from(b[0]),
+                y_min_px: f64::from(b[1]),
+                x_max_px: f64::from(b[2]),
+                y_max_px: f64::from(b[3]),
+            };
+            match self.classifier.prepare_region(rgb, region) {
+                Ok(c) => crops.push(c),
+                Err(e) => {
+                    tracing::warn!(error = %e, bbox = ?b, "region crop refused; not classified");
+                    return;
+                }
+            }
+        }
+        let classes = match self.classifier.classify(&crops) {
+            Ok(c) => c,
+            Err(e) => {
+                tracing::warn!(error = %e, "classification failed; regions kept unlabelled");
+                return;
+            }
+        };
+        let policy = self.policy.clone();
+        for (r, c) in regions.iter_mut().zip(&classes) {
+            if let Some(&top) = c.top_k_indices(1).first() {
+                r.label = self.classifier.labels().get(top).cloned();
+                r.label_confidence = c.probabilities.get(top).copied();
+            }
+            let b = r.bbox_px;
+            let extent =
+                (f64::from((b[2] - b[0]).max(0.0)) * f64::from((b[3] - b[1]).max(0.0))).sqrt();
+            let track = self.track_for(r.position_enu_m);
+            track.evidence.observe(c, r.features, extent);
+            r.track_id = Some(track.id);
+            let decision = policy.decide(&track.evidence.evidence());
+            r.map_update = Some(decision);
+        }
+    }
+
+    /// The track of a region at `position` (the nearest within the radius), or a new one.
+    fn track_for(&mut self, position: Option<[f64; 3]>) -> &mut Track {
+        let r_sq = self.track_radius_m * self.track_radius_m;
+        let found = position.and_then(|p| {
+            self.tracks
+                .iter()
+                .enumerate()
+                .filter_map(|(i, t)| {
+                    let q = t.position_enu_m?;
+                    let d = (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>();
+                    (d <= r_sq).then_some((i, d))
+                })
+                .min_by(|a, b| a.1.total_cmp(&b.1))
+                .map(|(i, _)| i)
+        });
+        let index = match found {
+            Some(i) => {
+                if let (Some(t), Some(p)) = (self.tracks.get_mut(i), position) {
+                    t.position_enu_m = Some(p);
+                }
+                i
+            }
+            None => {
+                if self.tracks.len() >= MAX_TRACKS {
+                    self.tracks.remove(0);
+                }
+                let id = self.tracks.last().map_or(0, |t| t.id.wrapping_add(1));
+                self.tracks.push(Track {
+                    id,
+                    position_enu_m: position,
+                    evidence: ChangeTrack::new(self.classifier.num_classes()),
+                });
+                self.tracks.len() - 1
+            }
+        };
+        &mut self.tracks[index]
+    }
+}
