@@ -483,11 +483,11 @@ pub fn find_objects(
             if let Some(p) = surface.get(k).and_then(|&s| projected.get(s)) {
                 let (dx, dy) = (p.pixel_px[0] - pixel[0], p.pixel_px[1] - pixel[1]);
                 if dx * dx + dy * dy <= r_sq {
-                    depths.push(p.depth_m);
+                    depths.push(f64::from(p.depth_m));
                 }
             }
         });
-        let Some(surface_depth) = percentile_f32(&mut depths, cfg.surface_percentile) else {
+        let Some(surface_depth) = percentile(&mut depths, f64::from(cfg.surface_percentile)) else {
             continue;
         };
         let depth = (r_a * x + t_a).z;
@@ -495,7 +495,7 @@ pub fn find_objects(
             feature_index: i as u32,
             pixel_px: pixel,
             point_world_m: [x.x, x.y, x.z],
-            depth_ratio: depth / f64::from(surface_depth),
+            depth_ratio: depth / surface_depth,
         });
     }
 
@@ -545,7 +545,7 @@ pub fn find_objects(
             .map(|g| f64::from(g[2]))
             .collect();
         let ground = if heights.len() > 3 {
-            percentile_f64(&mut heights, cfg.ground_percentile).unwrap_or(lo.z)
+            percentile(&mut heights, cfg.ground_percentile).unwrap_or(lo.z)
         } else {
             lo.z
         };
@@ -695,19 +695,7 @@ fn dbscan_3d(points: &[Vector3<f64>], eps: f64, min_points: usize) -> Vec<Option
     labels
 }
 
-fn percentile_f32(values: &mut [f32], q: f32) -> Option<f32> {
-    if values.is_empty() {
-        return None;
-    }
-    values.sort_by(f32::total_cmp);
-    let pos = q.clamp(0.0, 1.0) * (values.len() - 1) as f32;
-    let (lo, frac) = (pos.floor() as usize, pos.fract());
-    let a = *values.get(lo)?;
-    let b = values.get(lo + 1).copied().unwrap_or(a);
-    Some(a + (b - a) * frac)
-}
-
-fn percentile_f64(values: &mut [f64], q: f64) -> Option<f64> {
+fn percentile(values: &mut [f64], q: f64) -> Option<f64> {
     if values.is_empty() {
         return None;
     }

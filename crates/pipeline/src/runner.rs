@@ -515,10 +515,8 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
                 }
             }
             // End of stream: the last held frame, against its previous frame only.
-            let det2 = det.clone();
-            let annotate2 = annotate.clone();
             let out = pool
-                .run(move || window.flush(&det2, labeller.as_mut(), annotate2.as_deref()))
+                .run(move || window.flush(&det, labeller.as_mut(), annotate.as_deref()))
                 .await;
             if let Some(Some(res)) = out {
                 let span = tracing::info_span!("frame", seq = res.seq);
