@@ -5,6 +5,7 @@
 use std::f64::consts::PI;
 
 use crate::fastmath::{expn, expn_lookup, expn_split, fast_atan2_f, fast_sqrt_f};
+use crate::simd::{dispatch, Isa};
 use crate::Normalization;
 
 /// Orientation bins of the descriptor.
@@ -85,6 +86,7 @@ fn floor_f64(x: f64) -> f64 {
 /// on the octave border, central differences inside (VLFeat's `update_gradient`).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn gradient_rows(
+    isa: Isa,
     level: &[f32],
     w: usize,
     h: usize,
@@ -98,51 +100,73 @@ pub(crate) fn gradient_rows(
     if w < 2 || h < 2 || y1 <= y0 {
         return;
     }
+    let chunk = ((y1 - y0) / (threads * 4).max(1)).max(1);
+    out[..2 * w * (y1 - y0)]
+        .par_chunks_mut(2 * w * chunk)
+        .enumerate()
+        .for_each(|(ci, rows)| gradient_chunk(isa, level, w, h, first_row, y0 + ci * chunk, rows));
+}
+
+dispatch! {
+    /// Gradient rows `y..` (as many as `rows` holds) for [`gradient_rows`].
+    fn gradient_chunk(
+        level: &[f32],
+        w: usize,
+        h: usize,
+        first_row: usize,
+        y_first: usize,
+        rows: &mut [f32],
+    ) => gradient_chunk_body;
+}
+
+#[inline(always)]
+fn gradient_chunk_body(
+    level: &[f32],
+    w: usize,
+    h: usize,
+    first_row: usize,
+    y_first: usize,
+    rows: &mut [f32],
+) {
     let two_pi = (2.0 * PI) as f32;
     let row_of = |y: usize| {
         let r = y.saturating_sub(first_row);
         level.get(r * w..r * w + w).unwrap_or(&[])
     };
-    let chunk = ((y1 - y0) / (threads * 4).max(1)).max(1);
-    out[..2 * w * (y1 - y0)]
-        .par_chunks_mut(2 * w * chunk)
-        .enumerate()
-        .for_each(|(ci, rows)| {
-            let mut gxs = vec![0f32; w];
-            let mut gys = vec![0f32; w];
-            for (ri, o) in rows.chunks_exact_mut(2 * w).enumerate() {
-                let y = y0 + ci * chunk + ri;
-                let cur = row_of(y);
-                let up = row_of(y.saturating_sub(1));
-                let down = row_of((y + 1).min(h - 1));
-                if cur.len() != w || up.len() != w || down.len() != w {
-                    o.fill(0.0);
-                    continue;
-                }
-                let (yscale, up, down) = if y == 0 {
-                    (1.0f32, cur, down)
-                } else if y == h - 1 {
-                    (1.0f32, up, cur)
-                } else {
-                    (0.5f32, up, down)
-                };
-                // gx, gy into the output slots, then magnitude and angle in place: both loops
-                // are branch-free so that they vectorise
-                gxs[0] = cur[1] - cur[0];
-                gxs[w - 1] = cur[w - 1] - cur[w - 2];
-                for (g, pair) in gxs[1..w - 1].iter_mut().zip(cur.windows(3)) {
-                    *g = 0.5 * (pair[2] - pair[0]);
-                }
-                for ((g, &d), &u) in gys.iter_mut().zip(down).zip(up) {
-                    *g = yscale * (d - u);
-                }
-                for ((pair, &gx), &gy) in o.chunks_exact_mut(2).zip(&gxs).zip(&gys) {
-                    pair[0] = fast_sqrt_f(gx * gx + gy * gy);
-                    let a = (fast_atan2_f(gy, gx) as f64 + 2.0 * PI) as f32;
-                    pair[1] = if a > two_pi { a - two_pi } else { a };
-                }
-            }
-        });
+    let mut gxs = vec![0f32; w];
+    let mut gys = vec![0f32; w];
+    for (ri, o) in rows.chunks_exact_mut(2 * w).enumerate() {
+        let y = y_first + ri;
+        let cur = row_of(y);
+        let up = row_of(y.saturating_sub(1));
+        let down = row_of((y + 1).min(h - 1));
+        if cur.len() != w || up.len() != w || down.len() != w {
+            o.fill(0.0);
+            continue;
+        }
+        let (yscale, up, down) = if y == 0 {
+            (1.0f32, cur, down)
+        } else if y == h - 1 {
+            (1.0f32, up, cur)
+        } else {
+            (0.5f32, up, down)
+        };
+        // gx, gy into the output slots, then magnitude and angle in place: both loops
+        // are branch-free so that they vectorise
+        gxs[0] = cur[1] - cur[0];
+        gxs[w - 1] = cur[w - 1] - cur[w - 2];
+        for (g, pair) in gxs[1..w - 1].iter_mut().zip(cur.windows(3)) {
+            *g = 0.5 * (pair[2] - pair[0]);
+        }
+        for ((g, &d), &u) in gys.iter_mut().zip(down).zip(up) {
+            *g = yscale * (d - u);
+        }
+        for ((pair, &gx), &gy) in o.chunks_exact_mut(2).zip(&gxs).zip(&gys) {
+            pair[0] = fast_sqrt_f(gx * gx + gy * gy);
+            let a = (fast_atan2_f(gy, gx) as f64 + 2.0 * PI) as f32;
+            pair[1] = if a > two_pi { a - two_pi } else { a };
+        }
+    }
 }
 
 /// Keypoint geometry in octave coordinates, as VLFeat stores it (single precision).
@@ -158,6 +182,7 @@ pub(crate) struct OctaveKeypoint {
 
 /// Up to four orientations (radians), the local maxima of the smoothed 36-bin histogram that
 /// reach 80 % of the highest one, in bin order. Returns how many were written.
+#[inline(always)]
 pub(crate) fn orientations(
     level: &GradView<'_>,
     k: &OctaveKeypoint,
@@ -330,6 +355,7 @@ impl Default for Samples {
 }
 
 /// L2-normalises in place (VLFeat's `normalize_histogram`), returns the norm used.
+#[inline(always)]
 fn normalize_l2(d: &mut [f32; 128]) -> f32 {
     let mut norm = 0f32;
     for v in d.iter() {
@@ -344,6 +370,7 @@ fn normalize_l2(d: &mut [f32; 128]) -> f32 {
 
 /// VLFeat's float descriptor (its own bin order: orientation fastest, then x, then y).
 /// Returns `false` (descriptor left zero) when the keypoint is outside the level.
+#[inline(always)]
 pub(crate) fn raw_descriptor(
     level: &GradView<'_>,
     k: &OctaveKeypoint,
@@ -539,6 +566,7 @@ const Q: [usize; 8] = [0, 7, 6, 5, 4, 3, 2, 1];
 
 /// COLMAP's post-processing of a VLFeat descriptor: normalisation, `round(512 d)` clamped to
 /// `0..=255`, then the bin transposition into Lowe's layout.
+#[inline(always)]
 pub(crate) fn finalize(vl: &[f32; 128], norm: Normalization) -> [u8; 128] {
     let mut d = *vl;
     match norm {
@@ -613,7 +641,7 @@ mod tests {
         let (w, h) = (41, 41);
         let data: Vec<f32> = (0..w * h).map(|i| (i % w) as f32 * 0.01).collect();
         let mut g = vec![0f32; 2 * w * h];
-        gradient_rows(&data, w, h, 0, 0, h, &mut g, 1);
+        gradient_rows(Isa::PLAIN, &data, w, h, 0, 0, h, &mut g, 1);
         let level = GradView {
             data: &g,
             width: w,
@@ -633,7 +661,7 @@ mod tests {
         // ramp along +y (image down): angle pi/2
         let data: Vec<f32> = (0..w * h).map(|i| (i / w) as f32 * 0.01).collect();
         let mut g2 = vec![0f32; 2 * w * h];
-        gradient_rows(&data, w, h, 0, 0, h, &mut g2, 1);
+        gradient_rows(Isa::PLAIN, &data, w, h, 0, 0, h, &mut g2, 1);
         let level = GradView { data: &g2, ..level };
         let n = orientations(&level, &k, &mut a);
         assert!(n >= 1);

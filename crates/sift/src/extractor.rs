@@ -6,6 +6,7 @@ use crate::octave::{
     Thresholds,
 };
 use crate::options::MAX_SIDE;
+use crate::simd::Isa;
 use crate::{FeatureCap, SiftError, SiftOptions};
 
 /// A keypoint in COLMAP's convention: pixel coordinates with the origin at the top-left image
@@ -56,6 +57,7 @@ impl Features {
 /// the thread pool are reused.
 pub struct Extractor {
     options: SiftOptions,
+    isa: Isa,
     space: ScaleSpace,
     pool: rayon::ThreadPool,
     bufs: BandBuffers,
@@ -67,6 +69,7 @@ impl std::fmt::Debug for Extractor {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("Extractor")
             .field("options", &self.options)
+            .field("simd", &self.isa.name())
             .finish_non_exhaustive()
     }
 }
@@ -86,12 +89,25 @@ impl Extractor {
         let space = ScaleSpace::new(options.octave_resolution, options.first_octave);
         Ok(Self {
             options,
+            isa: Isa::best(),
             space,
             pool,
             bufs: BandBuffers::default(),
             base: Vec::new(),
             next_base: Vec::new(),
         })
+    }
+
+    /// Which compiled copy of the hot loops this extractor runs, chosen once from the CPU:
+    /// `"avx2+fma"` (x86_64 with AVX2 and FMA) or `"baseline"`. The output does not depend on it.
+    pub fn simd_path(&self) -> &'static str {
+        self.isa.name()
+    }
+
+    /// Forces the baseline copy of the hot loops (for comparisons; the output is the same).
+    #[cfg(test)]
+    pub(crate) fn force_isa(&mut self, isa: Isa) {
+        self.isa = isa;
     }
 
     /// The options in use.
@@ -144,6 +160,7 @@ impl Extractor {
         }
         let levels = self.pool.install(|| {
             run_pyramid(
+                self.isa,
                 &self.options,
                 &self.space,
                 work,
@@ -167,6 +184,7 @@ impl Extractor {
 
 /// Runs every octave; returns per (octave, level) outputs, finest first.
 fn run_pyramid(
+    isa: Isa,
     opts: &SiftOptions,
     space: &ScaleSpace,
     img: &GreyImage,
@@ -214,6 +232,7 @@ fn run_pyramid(
                 BaseSource::Plane(base)
             };
             octave::process_octave(
+                isa,
                 space,
                 &geom,
                 &src,
@@ -326,4 +345,76 @@ fn grid_select(
         .zip(keep)
         .filter_map(|(f, k)| k.then_some(f))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::simd::test_rng::Rng;
+
+    /// Random blobs on random noise: many keypoints at every octave.
+    fn image(w: usize, h: usize, seed: u64) -> GreyImage {
+        let mut rng = Rng(seed);
+        let mut f: Vec<f32> = (0..w * h).map(|_| 100.0 + 30.0 * rng.unit()).collect();
+        for _ in 0..w * h / 150 {
+            let (cx, cy) = (rng.unit() * w as f32, rng.unit() * h as f32);
+            let s = 1.0 + 8.0 * rng.unit();
+            let a = (rng.unit() - 0.5) * 200.0;
+            let r = (3.0 * s) as isize;
+            for y in (cy as isize - r).max(0)..(cy as isize + r).min(h as isize) {
+                for x in (cx as isize - r).max(0)..(cx as isize + r).min(w as isize) {
+                    let d2 = (x as f32 - cx).powi(2) + (y as f32 - cy).powi(2);
+                    f[y as usize * w + x as usize] += a * (-d2 / (2.0 * s * s)).exp();
+                }
+            }
+        }
+        let px = f
+            .iter()
+            .map(|v| v.round().clamp(0.0, 255.0) as u8)
+            .collect();
+        GreyImage::new(w, h, px).expect("sized")
+    }
+
+    /// Bit patterns of everything an extraction returns.
+    fn bits(f: &Features) -> Vec<u32> {
+        let mut v = Vec::new();
+        for ((k, d), r) in f.keypoints.iter().zip(&f.descriptors).zip(&f.responses) {
+            v.extend([k.x_px, k.y_px, k.scale_px, k.orientation_rad, *r].map(f32::to_bits));
+            v.extend(d.iter().map(|&b| b as u32));
+        }
+        v
+    }
+
+    /// The AVX2 copy of the hot loops gives exactly the baseline copy's output, whole octaves
+    /// and banded, with one and several threads.
+    #[test]
+    fn every_simd_path_gives_the_same_features() {
+        for (w, h, seed) in [(333, 251, 1u64), (160, 97, 2)] {
+            let img = image(w, h, seed);
+            for (threads, budget) in [(1, 96 << 20), (3, 1 << 20)] {
+                let opts = SiftOptions {
+                    num_threads: threads,
+                    strip_budget_bytes: budget,
+                    max_num_features: 1 << 20,
+                    ..SiftOptions::default()
+                };
+                let run = |isa: Isa| {
+                    let mut ex = Extractor::new(opts.clone()).expect("valid options");
+                    ex.force_isa(isa);
+                    ex.extract(&img).expect("extracts")
+                };
+                let plain = run(Isa::PLAIN);
+                assert!(plain.len() > 50, "{} features", plain.len());
+                for isa in Isa::available() {
+                    assert_eq!(bits(&run(isa)), bits(&plain), "{}", isa.name());
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn reports_its_simd_path() {
+        let ex = Extractor::new(SiftOptions::default()).expect("valid options");
+        assert_eq!(ex.simd_path(), Isa::best().name());
+    }
 }

@@ -8,6 +8,8 @@
 
 use rayon::prelude::*;
 
+use crate::simd::{dispatch, Isa};
+
 /// A normalised, symmetric Gaussian kernel.
 #[derive(Debug, Clone)]
 pub(crate) struct Kernel {
@@ -49,7 +51,7 @@ const BLOCK: usize = 32;
 /// `out[x] = sum_j taps[j] * src_j[x]`, the taps summed in order from 0.0 (VLFeat's order),
 /// where `src(j, x0, len)` is `src_j[x0..x0 + len]`. Works on blocks of [`BLOCK`] outputs so
 /// that the partial sums stay in registers across taps instead of going through memory.
-#[inline]
+#[inline(always)]
 fn accumulate<'a>(out: &mut [f32], taps: &[f32], src: impl Fn(usize, usize, usize) -> &'a [f32]) {
     let n = out.len();
     let mut blocks = out.chunks_exact_mut(BLOCK);
@@ -78,7 +80,9 @@ fn accumulate<'a>(out: &mut [f32], taps: &[f32], src: impl Fn(usize, usize, usiz
 }
 
 /// Vertical pass: `dst[r] = sum_k taps[k] * src[clamp(r + k - radius)]`, rows clamped to the band.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn vertical(
+    isa: Isa,
     src: &[f32],
     dst: &mut [f32],
     w: usize,
@@ -94,19 +98,31 @@ pub(crate) fn vertical(
     let chunk = rows_per_task(rows, threads);
     dst.par_chunks_mut(w * chunk)
         .enumerate()
-        .for_each(|(ci, out_rows)| {
-            for (ri, out) in out_rows.chunks_exact_mut(w).enumerate() {
-                let r = ci * chunk + ri;
-                accumulate(out, &k.taps, |j, x0, len| {
-                    let rr = (r + j).saturating_sub(k.radius).min(rows - 1);
-                    &src[rr * w + x0..rr * w + x0 + len]
-                });
-            }
+        .for_each(|(ci, out_rows)| vertical_rows(isa, src, out_rows, w, ci * chunk, k));
+}
+
+dispatch! {
+    /// Rows `r0..` of the vertical pass (as many as `out_rows` holds) over the band `src`.
+    fn vertical_rows(src: &[f32], out_rows: &mut [f32], w: usize, r0: usize, k: &Kernel) =>
+        vertical_rows_body;
+}
+
+#[inline(always)]
+fn vertical_rows_body(src: &[f32], out_rows: &mut [f32], w: usize, r0: usize, k: &Kernel) {
+    let rows = src.len() / w;
+    for (ri, out) in out_rows.chunks_exact_mut(w).enumerate() {
+        let r = r0 + ri;
+        accumulate(out, &k.taps, |j, x0, len| {
+            let rr = (r + j).saturating_sub(k.radius).min(rows - 1);
+            &src[rr * w + x0..rr * w + x0 + len]
         });
+    }
 }
 
 /// Horizontal pass: `dst[x] = sum_k taps[k] * src[clamp(x + k - radius)]` on every row.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn horizontal(
+    isa: Isa,
     src: &[f32],
     dst: &mut [f32],
     w: usize,
@@ -120,20 +136,29 @@ pub(crate) fn horizontal(
     let n = w * rows;
     let (src, dst) = (&src[..n], &mut dst[..n]);
     let chunk = rows_per_task(rows, threads);
-    let rad = k.radius;
     dst.par_chunks_mut(w * chunk)
         .zip(src.par_chunks(w * chunk))
-        .for_each(|(out_rows, in_rows)| {
-            let mut pad = vec![0f32; w + 2 * rad];
-            for (out, inp) in out_rows.chunks_exact_mut(w).zip(in_rows.chunks_exact(w)) {
-                let (first, last) = (inp[0], inp[w - 1]);
-                pad[..rad].fill(first);
-                pad[rad..rad + w].copy_from_slice(inp);
-                pad[rad + w..].fill(last);
-                let pad = &pad;
-                accumulate(out, &k.taps, |j, x0, len| &pad[j + x0..j + x0 + len]);
-            }
-        });
+        .for_each(|(out_rows, in_rows)| horizontal_rows(isa, in_rows, out_rows, w, k));
+}
+
+dispatch! {
+    /// The horizontal pass on whole rows (`in_rows` and `out_rows` of equal length).
+    fn horizontal_rows(in_rows: &[f32], out_rows: &mut [f32], w: usize, k: &Kernel) =>
+        horizontal_rows_body;
+}
+
+#[inline(always)]
+fn horizontal_rows_body(in_rows: &[f32], out_rows: &mut [f32], w: usize, k: &Kernel) {
+    let rad = k.radius;
+    let mut pad = vec![0f32; w + 2 * rad];
+    for (out, inp) in out_rows.chunks_exact_mut(w).zip(in_rows.chunks_exact(w)) {
+        let (first, last) = (inp[0], inp[w - 1]);
+        pad[..rad].fill(first);
+        pad[rad..rad + w].copy_from_slice(inp);
+        pad[rad + w..].fill(last);
+        let pad = &pad;
+        accumulate(out, &k.taps, |j, x0, len| &pad[j + x0..j + x0 + len]);
+    }
 }
 
 #[cfg(test)]
@@ -188,13 +213,15 @@ mod tests {
         let img: Vec<f32> = (0..w * h)
             .map(|i| ((i * 7919) % 251) as f32 / 255.0)
             .collect();
-        for threads in [1, 3] {
-            let k = Kernel::new(1.7);
-            let mut tmp = vec![0f32; w * h];
-            let mut out = vec![0f32; w * h];
-            vertical(&img, &mut tmp, w, h, &k, threads);
-            horizontal(&tmp, &mut out, w, h, &k, threads);
-            assert_eq!(out, reference(&img, w, h, &k));
+        for isa in Isa::available() {
+            for threads in [1, 3] {
+                let k = Kernel::new(1.7);
+                let mut tmp = vec![0f32; w * h];
+                let mut out = vec![0f32; w * h];
+                vertical(isa, &img, &mut tmp, w, h, &k, threads);
+                horizontal(isa, &tmp, &mut out, w, h, &k, threads);
+                assert_eq!(out, reference(&img, w, h, &k), "{}", isa.name());
+            }
         }
     }
 
@@ -205,8 +232,40 @@ mod tests {
         let k = Kernel::new(2.5);
         let mut tmp = vec![0f32; w * h];
         let mut out = vec![0f32; w * h];
-        vertical(&img, &mut tmp, w, h, &k, 1);
-        horizontal(&tmp, &mut out, w, h, &k, 1);
+        vertical(Isa::PLAIN, &img, &mut tmp, w, h, &k, 1);
+        horizontal(Isa::PLAIN, &tmp, &mut out, w, h, &k, 1);
         assert!(out.iter().all(|v| (v - 0.5).abs() < 1e-6));
+    }
+
+    /// The AVX2 copy gives the plain copy's bits on random images, every kernel size the
+    /// scale space uses and widths around the block size.
+    #[test]
+    fn avx2_copy_matches_plain_on_random_input() {
+        let mut rng = crate::simd::test_rng::Rng(0x9e37_79b9_7f4a_7c15);
+        for (w, h) in [(1, 3), (31, 9), (32, 17), (97, 40), (301, 33)] {
+            let img: Vec<f32> = (0..w * h).map(|_| rng.unit()).collect();
+            for sigma in [0.4, 1.249, 1.226, 1.545, 1.946, 2.452, 3.09] {
+                let k = Kernel::new(sigma);
+                let run = |isa: Isa| {
+                    let mut tmp = vec![0f32; w * h];
+                    let mut out = vec![0f32; w * h];
+                    vertical(isa, &img, &mut tmp, w, h, &k, 2);
+                    horizontal(isa, &tmp, &mut out, w, h, &k, 2);
+                    (tmp, out)
+                };
+                let plain = run(Isa::PLAIN);
+                for isa in Isa::available() {
+                    let (t, o) = run(isa);
+                    assert!(t
+                        .iter()
+                        .zip(&plain.0)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()));
+                    assert!(o
+                        .iter()
+                        .zip(&plain.1)
+                        .all(|(a, b)| a.to_bits() == b.to_bits()));
+                }
+            }
+        }
     }
 }

@@ -27,6 +27,7 @@ mod gauss;
 mod image;
 mod octave;
 mod options;
+mod simd;
 pub mod text;
 
 pub use error::SiftError;

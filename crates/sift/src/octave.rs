@@ -6,6 +6,7 @@ use rayon::prelude::*;
 
 use crate::descriptor::{self, GradView, OctaveKeypoint, MAGNIF, ORIENT_WINDOW};
 use crate::gauss::{self, Kernel};
+use crate::simd::{dispatch, Isa};
 use crate::Normalization;
 
 /// Most moves of a keypoint during refinement (VLFeat iterates 5 times, moving up to 4 times).
@@ -270,8 +271,20 @@ fn smallest_f32_at_least(t: f64) -> f32 {
 /// Pixels tested together for the DoG threshold in the extremum scan.
 const SCAN_BLOCK: usize = 16;
 
-/// Scans rows `y0..y1` for 3x3x3 extrema (VLFeat's `CHECK_NEIGHBORS`).
-fn find_candidates(d: &DogView<'_>, y0: usize, y1: usize, w: usize, peak: f64) -> Vec<Candidate> {
+dispatch! {
+    /// Scans rows `y0..y1` for 3x3x3 extrema (VLFeat's `CHECK_NEIGHBORS`).
+    fn find_candidates(d: &DogView<'_>, y0: usize, y1: usize, w: usize, peak: f64) -> Vec<Candidate> =>
+        find_candidates_body;
+}
+
+#[inline(always)]
+fn find_candidates_body(
+    d: &DogView<'_>,
+    y0: usize,
+    y1: usize,
+    w: usize,
+    peak: f64,
+) -> Vec<Candidate> {
     let thr = smallest_f32_at_least(0.8 * peak);
     let neg_thr = -smallest_f32_at_least(0.8 * peak);
     let mut out = Vec::new();
@@ -327,6 +340,7 @@ fn find_candidates(d: &DogView<'_>, y0: usize, y1: usize, w: usize, peak: f64) -
 /// 26 neighbours. Every comparison is evaluated (no early exit) so that the loop has no
 /// data-dependent branches; the DoG values are the same `b - a` differences as VLFeat's.
 #[allow(clippy::needless_range_loop)]
+#[inline(always)]
 fn extrema_in_block<'a>(
     levels: &[[&'a [f32]; 3]; 4],
     x0: usize,
@@ -497,6 +511,7 @@ fn solve3(a: &mut [[f64; 3]; 3], b: &mut [f64; 3]) {
 /// when given.
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn process_octave(
+    isa: Isa,
     space: &ScaleSpace,
     geom: &OctaveGeom,
     src: &BaseSource<'_>,
@@ -545,16 +560,16 @@ pub(crate) fn process_octave(
             let p0 = &mut ring[slot(space.s_min)];
             fill_base(src, geom, a, b, p0);
             if let Some(k) = base_kernel {
-                gauss::vertical(p0, temp, w, rows, k, threads);
-                gauss::horizontal(temp, p0, w, rows, k, threads);
+                gauss::vertical(isa, p0, temp, w, rows, k, threads);
+                gauss::horizontal(isa, temp, p0, w, rows, k, threads);
             }
         }
         let smooth_level = |bufs: &mut BandBuffers, lvl: i32| {
             let k = &space.level_kernels[(lvl - space.s_min - 1) as usize];
             let (src_i, dst_i) = (slot(lvl - 1), slot(lvl));
             let BandBuffers { ring, temp, .. } = bufs;
-            gauss::vertical(&ring[src_i], temp, w, rows, k, threads);
-            gauss::horizontal(temp, &mut ring[dst_i], w, rows, k, threads);
+            gauss::vertical(isa, &ring[src_i], temp, w, rows, k, threads);
+            gauss::horizontal(isa, temp, &mut ring[dst_i], w, rows, k, threads);
         };
         for lvl in space.s_min + 1..=(space.s_min + 3).min(space.s_max) {
             smooth_level(bufs, lvl);
@@ -585,7 +600,7 @@ pub(crate) fn process_octave(
                     .collect();
                 chunks
                     .par_iter()
-                    .map(|&(c0, c1)| find_candidates(&dog, c0, c1, w, th.peak))
+                    .map(|&(c0, c1)| find_candidates(isa, &dog, c0, c1, w, th.peak))
                     .collect::<Vec<_>>()
                     .concat()
             } else {
@@ -604,7 +619,7 @@ pub(crate) fn process_octave(
                 let gy0 = ys.clone().min().unwrap_or(0).saturating_sub(reach).max(a);
                 let gy1 = (ys.max().unwrap_or(0) + reach + 1).min(b);
                 bufs.grad.resize(2 * w * (gy1 - gy0), 0.0);
-                descriptor::gradient_rows(g[1], w, h, a, gy0, gy1, &mut bufs.grad, threads);
+                descriptor::gradient_rows(isa, g[1], w, h, a, gy0, gy1, &mut bufs.grad, threads);
                 let gv = GradView {
                     data: &bufs.grad,
                     width: w,
@@ -613,7 +628,7 @@ pub(crate) fn process_octave(
                 };
                 results = kps
                     .par_iter()
-                    .map(|kp| describe(&gv, kp, xper, settings))
+                    .map(|kp| describe(isa, &gv, kp, xper, settings))
                     .collect();
             }
             let out = &mut levels[(s - space.s_min - 1) as usize];
@@ -637,8 +652,18 @@ pub(crate) fn process_octave(
     }
 }
 
-/// Orientations and descriptors of one keypoint.
-fn describe(
+dispatch! {
+    /// Orientations and descriptors of one keypoint.
+    fn describe(
+        level: &GradView<'_>,
+        kp: &RawKeypoint,
+        xper: f64,
+        settings: DescribeSettings,
+    ) -> Vec<LevelFeature> => describe_body;
+}
+
+#[inline(always)]
+fn describe_body(
     level: &GradView<'_>,
     kp: &RawKeypoint,
     xper: f64,
@@ -672,6 +697,94 @@ fn describe(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::simd::test_rng::Rng;
+
+    /// The extremum scan's AVX2 copy finds exactly the baseline copy's candidates on random
+    /// DoG stacks (noise gives extrema everywhere), for widths around the block size.
+    #[test]
+    fn candidate_scan_is_the_same_on_every_simd_path() {
+        let mut rng = Rng(77);
+        for (w, rows) in [(3, 5), (17, 9), (40, 31), (203, 26)] {
+            let levels: Vec<Vec<f32>> = (0..4)
+                .map(|l| {
+                    (0..w * rows)
+                        .map(|_| l as f32 * 0.01 + 0.05 * rng.unit())
+                        .collect()
+                })
+                .collect();
+            let dog = DogView {
+                g: [&levels[0], &levels[1], &levels[2], &levels[3]],
+                w,
+                first_row: 3,
+                rows,
+            };
+            for peak in [0.0005, 0.004, 0.02] {
+                let plain = find_candidates(Isa::PLAIN, &dog, 3, 3 + rows, w, peak);
+                for isa in Isa::available() {
+                    let got = find_candidates(isa, &dog, 3, 3 + rows, w, peak);
+                    let xy = |c: &Vec<Candidate>| c.iter().map(|c| (c.x, c.y)).collect::<Vec<_>>();
+                    assert_eq!(xy(&got), xy(&plain), "{}", isa.name());
+                }
+                if peak < 0.001 && w > 3 {
+                    assert!(!plain.is_empty());
+                }
+            }
+        }
+    }
+
+    /// Orientations and descriptors from the AVX2 copy equal the baseline copy's bit for bit
+    /// on random gradients and keypoints (fractional positions, all scales, near borders).
+    #[test]
+    fn describe_is_the_same_on_every_simd_path() {
+        let mut rng = Rng(4242);
+        let (w, h) = (120, 90);
+        let level: Vec<f32> = (0..w * h).map(|_| rng.unit()).collect();
+        let mut grad = vec![0f32; 2 * w * h];
+        for isa in Isa::available() {
+            let mut g2 = vec![0f32; 2 * w * h];
+            descriptor::gradient_rows(isa, &level, w, h, 0, 0, h, &mut g2, 2);
+            if isa == Isa::PLAIN {
+                grad = g2;
+            } else {
+                assert!(g2
+                    .iter()
+                    .zip(&grad)
+                    .all(|(a, b)| a.to_bits() == b.to_bits()));
+            }
+        }
+        let gv = GradView {
+            data: &grad,
+            width: w,
+            height: h,
+            first_row: 0,
+        };
+        let settings = DescribeSettings {
+            max_orientations: 4,
+            upright: false,
+            normalization: Normalization::L1Root,
+        };
+        let mut n = 0;
+        for i in 0..400 {
+            let xper = [0.5, 1.0, 2.0][i % 3];
+            let kp = RawKeypoint {
+                x: (rng.range(-2.0, w as f64 + 2.0) * xper) as f32,
+                y: (rng.range(-2.0, h as f64 + 2.0) * xper) as f32,
+                sigma: (rng.range(1.0, 6.5) * xper) as f32,
+                response: 0.1,
+            };
+            let plain = describe(Isa::PLAIN, &gv, &kp, xper, settings);
+            n += plain.len();
+            for isa in Isa::available() {
+                let got = describe(isa, &gv, &kp, xper, settings);
+                assert_eq!(got.len(), plain.len());
+                for (a, b) in got.iter().zip(&plain) {
+                    assert_eq!(a.angle.to_bits(), b.angle.to_bits(), "{}", isa.name());
+                    assert_eq!(a.descriptor, b.descriptor, "{}", isa.name());
+                }
+            }
+        }
+        assert!(n > 300, "{n} features");
+    }
 
     #[test]
     fn solve3_solves() {
