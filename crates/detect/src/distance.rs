@@ -85,6 +85,30 @@ pub fn distance_sq(a: &Descriptor, b: &Descriptor) -> u32 {
     distance_sq_with(Kernel::best_available(), a, b)
 }
 
+/// Hints the CPU to start loading `d` into the cache (a no-op where no stable prefetch
+/// instruction is available). Performance only: it has no observable effect.
+#[inline(always)]
+#[allow(unsafe_code)]
+pub fn prefetch_descriptor(d: &Descriptor) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
+        let p = d.as_ptr().cast::<i8>();
+        // SAFETY: `prefetch` (SSE, part of the x86_64 baseline) never faults and has no
+        // architectural effect; the addresses lie inside the 128-byte array (bytes 0, 64 and
+        // 127, so each of the up to three cache lines it spans is requested).
+        unsafe {
+            _mm_prefetch::<_MM_HINT_T0>(p);
+            _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(64));
+            _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(DESCRIPTOR_LEN - 1));
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = d;
+    }
+}
+
 /// Squared L2 distance with a chosen kernel. A kernel this machine cannot run falls back to the
 /// scalar reference (the result is the same either way).
 #[inline]

@@ -16,7 +16,7 @@
 //!    the smallest distance wins (ties: the lower feature index); the others are unmatched
 //!    with reason [`UnmatchedReason::LostConflict`].
 
-use crate::distance::{best_two, distances_sq_into, Descriptor};
+use crate::distance::{best_two, distances_sq_into, prefetch_descriptor, Descriptor};
 use crate::error::DetectError;
 use crate::features::FrameFeatures;
 use crate::projection::ProjectedPoint;
@@ -226,12 +226,19 @@ fn floor_f32(v: f32) -> f32 {
 const GATHER_MIN_USES: f64 = 4.0;
 
 /// Feature-grid cell size of [`Matcher`] in units of the points' mean ratio-circle radius
-/// (performance only).
-const FEATURE_CELL_PER_RADIUS: f32 = 2.0;
+/// (performance only): a little above one radius, so that most points find every feature in
+/// reach among the 3x3 cells around their own.
+const FEATURE_CELL_PER_RADIUS: f32 = 1.2;
 
-/// [`Matcher`] visits the projected points in windows of this many, each in feature-cell
+/// Smallest feature-grid cell of [`Matcher`], pixels (performance only).
+const MIN_FEATURE_CELL_PX: f32 = 4.0;
+
+/// [`Matcher`] prefetches the descriptor of the point this many places ahead in its visiting
 /// order (performance only).
-const POINT_CHUNK: usize = 2048;
+const PREFETCH_AHEAD: usize = 12;
+
+/// Width of [`Matcher`]'s batched circle tests (performance only).
+const NB_LANES: usize = 8;
 
 /// Upper bound on grid cells (the cell size grows if the points spread over a larger area).
 const MAX_GRID_CELLS: f32 = 1_048_576.0;
@@ -848,14 +855,16 @@ impl FeatureState {
 /// [`directed_match_reference`], faster on large maps.
 ///
 /// It turns the loop around: instead of each feature fetching the descriptors of the map
-/// points around it (a cache miss per candidate into a multi-megabyte descriptor table), it
-/// walks the projected points in their own order, which reads the map's descriptors
-/// sequentially, and compares each point with the frame features inside its ratio circle
-/// (found in a small grid of features, whose descriptors are gathered once into that grid's
-/// order). Each feature keeps a running best-two state ranked by `(distance, reference visiting
-/// order)`, so ties, ratio tests and the statistics come out exactly as in the reference. A
-/// (feature, point) pair is a candidate under precisely the reference's conditions (the same
-/// cell tests on the same point grid, then the exact circle).
+/// points around it, it walks the projected points in the order of a small grid of frame
+/// features (cells a little larger than the typical ratio radius; positions, descriptors and
+/// states gathered into that grid's order), so the features a point is compared with are read
+/// in one sweep and stay in cache, while each point's own descriptor is prefetched a few points
+/// ahead. A point tests the features of the 3x3 cells around its own in batches of
+/// [`NB_LANES`] without branches (or, if its reach is larger, the cells in reach). Each feature
+/// keeps a running best-two state ranked by `(distance, reference visiting order)`, so ties,
+/// ratio tests and the statistics come out exactly as in the reference. A (feature, point) pair
+/// is a candidate under precisely the reference's conditions (the same cell tests on the same
+/// point grid, then the exact circle).
 #[derive(Debug, Default)]
 pub struct Matcher {
     seen: Vec<u64>,
@@ -877,8 +886,12 @@ pub struct Matcher {
     /// Points: feature cell (`u32::MAX`: skipped), next free slot per cell, visiting order.
     p_cell: Vec<u32>,
     p_next: Vec<u32>,
-    p_order: Vec<u32>,
-    p_chunks: Vec<u32>,
+    visit: Vec<VisitPoint>,
+    hit_d2: Vec<f32>,
+    /// Features of the 3x3 feature cells around the current one (padded).
+    nb_x: Vec<f32>,
+    nb_y: Vec<f32>,
+    nb_slot: Vec<u32>,
     cand_slot: Vec<u32>,
     cand_own: Vec<bool>,
     dists: Vec<u32>,
@@ -922,8 +935,8 @@ impl Matcher {
         self.candidate
             .resize(features.len(), Err(UnmatchedReason::NoCandidate));
         if grid.cols > 0 {
-            // Feature cells about as large as the points' typical ratio-circle diameter: a
-            // point then looks at 1-2 cells per axis (few rows, few empty cells).
+            // Feature cells a little larger than the points' typical ratio-circle radius: a
+            // point then finds every feature in reach among the 3x3 cells around its own.
             let (mut sum_rw, mut n_rw) = (0.0f64, 0usize);
             for &r in &self.radii {
                 if !r.is_nan() {
@@ -932,7 +945,7 @@ impl Matcher {
                 }
             }
             let mean_rw = (sum_rw / n_rw.max(1) as f64) as f32;
-            let cell = cfg.cell_size_px.max(FEATURE_CELL_PER_RADIUS * mean_rw);
+            let cell = (FEATURE_CELL_PER_RADIUS * mean_rw).max(MIN_FEATURE_CELL_PX);
             self.bucket_features(&grid, features, cell);
             self.scan_points(&grid, projected, map_descriptors, cfg);
             for (k, st) in self.f_state.iter().enumerate() {
@@ -1050,8 +1063,15 @@ impl Matcher {
         }
     }
 
-    /// Walks the projected points in order and folds every (feature, point) candidate pair
-    /// into the features' states.
+    /// Walks the projected points in row-major order of the feature cell they fall in (stable
+    /// by projected index) and folds every (feature, point) candidate pair into the features'
+    /// states.
+    ///
+    /// Consecutive points then look at the same few feature cells: the features' positions,
+    /// descriptors and states are read in one sweep and stay in L1/L2. Each point's own
+    /// descriptor is a random read into the map's table; it is prefetched
+    /// [`PREFETCH_AHEAD`] points ahead. Only the visiting order differs from the reference:
+    /// candidates are ranked by `(distance, key)`, independent of it.
     fn scan_points(
         &mut self,
         grid: &Grid,
@@ -1065,16 +1085,9 @@ impl Matcher {
         }
         self.hits.clear();
         self.hits.resize(self.f_x.len() + 1, 0);
-        // Visiting order: the projected points in windows of `POINT_CHUNK` (consecutive in
-        // projected order, i.e. a stretch of the map's descriptor table), each window in
-        // row-major order of the feature cell its points fall in (stable by projected index).
-        // Consecutive points then look at the same few feature cells, whose positions,
-        // descriptors and states stay in L1/L2 (in projected order consecutive points are
-        // typically 30-130 px apart, and candidates missed the cache in the feature arrays),
-        // while the map's descriptors are still read one window at a time. Only the visiting
-        // order changes: candidates are ranked by `(distance, key)`, independent of it.
+        self.hit_d2.clear();
+        self.hit_d2.resize(self.f_x.len() + 1, 0.0);
         let n_fc = fg.cols * fg.rows;
-        let chunk = POINT_CHUNK.max(1);
         self.p_cell.clear();
         self.p_cell
             .extend(projected.iter().zip(&self.radii).map(|(p, r)| {
@@ -1084,135 +1097,250 @@ impl Matcher {
                     fg.cell_of(p.pixel_px[0], p.pixel_px[1]) as u32
                 }
             }));
-        self.p_order.clear();
-        self.p_order.resize(projected.len(), u32::MAX);
-        let mut base = 0usize;
-        self.p_chunks.clear();
-        for (ci, cells) in self.p_cell.chunks(chunk).enumerate() {
-            let first = ci * chunk;
-            self.p_chunks.push(base as u32);
-            self.p_next.clear();
-            self.p_next.resize(n_fc + 1, 0);
-            for &c in cells {
-                if let Some(k) = self.p_next.get_mut(c as usize + 1) {
-                    *k += 1;
-                }
+        // Counting sort by feature cell: p_next[c] = points in cells < c.
+        self.p_next.clear();
+        self.p_next.resize(n_fc + 1, 0);
+        for &c in &self.p_cell {
+            if let Some(k) = self.p_next.get_mut(c as usize + 1) {
+                *k += 1;
             }
-            let mut run = base as u32;
-            for k in self.p_next.iter_mut() {
-                run += *k;
-                *k = run;
-            }
-            // p_next[c] = base + points of this chunk in cells < c.
-            for (j, &c) in cells.iter().enumerate() {
-                if let Some(slot) = self.p_next.get_mut(c as usize) {
-                    if let Some(o) = self.p_order.get_mut(*slot as usize) {
-                        *o = (first + j) as u32;
-                    }
-                    *slot += 1;
-                }
-            }
-            base = run as usize;
         }
-        self.p_order.truncate(base);
-        let mut touched = 0u32;
-        let mut ci = 0usize;
-        for (k, &pi) in self.p_order.iter().enumerate() {
-            while self.p_chunks.get(ci).is_some_and(|&b| b as usize <= k) {
-                // Stream the window's points and descriptors into the cache (sequential reads,
-                // which the hardware prefetcher follows), before visiting them out of order.
-                let lo = (ci * chunk).min(projected.len());
-                let hi = ((ci + 1) * chunk).min(projected.len());
-                for p in projected.get(lo..hi).unwrap_or(&[]) {
-                    if let Some(d) = map_descriptors.get(p.map_index as usize) {
-                        touched = touched.wrapping_add(u32::from(d[0]) + u32::from(d[64]));
-                    }
-                }
-                ci += 1;
-            }
-            let (Some(p), Some(&r)) = (projected.get(pi as usize), self.radii.get(pi as usize))
-            else {
+        for i in 1..self.p_next.len() {
+            self.p_next[i] += self.p_next[i - 1];
+        }
+        let total = self.p_next.get(n_fc).copied().unwrap_or(0) as usize;
+        self.visit.clear();
+        self.visit.resize(total, VisitPoint::EMPTY);
+        for (pi, (&c, (p, &r))) in self
+            .p_cell
+            .iter()
+            .zip(projected.iter().zip(&self.radii))
+            .enumerate()
+        {
+            let Some(slot) = self.p_next.get_mut(c as usize) else {
                 continue;
             };
-            let Some(pd) = map_descriptors.get(p.map_index as usize) else {
-                continue;
-            };
+            let s = *slot as usize;
+            *slot += 1;
             let (px, py) = (p.pixel_px[0], p.pixel_px[1]);
             let rw = r.max(cfg.ratio_radius_px);
-            let (rw2, rr) = (rw * rw, r * r);
-            // Conservative bound on |feature - point| for `d2 <= rw2` in f32, with slack for
-            // the rounding of the cell computations (performance only: the exact tests follow).
-            let reach = rw * 1.001 + 1e-3 + px.abs().max(py.abs()) * 1e-5;
-            let Some((fx0, fx1, fy0, fy1)) = fg.range(px, py, reach) else {
+            let (gx, gy) = grid.cell_xy(px, py);
+            if let Some(v) = self.visit.get_mut(s) {
+                *v = VisitPoint {
+                    x: px,
+                    y: py,
+                    rw,
+                    r,
+                    cx: gx as u32,
+                    cy: gy as u32,
+                    pi: pi as u32,
+                    map_index: p.map_index,
+                };
+            }
+        }
+        let visit = &self.visit;
+        let cols = fg.cols;
+        let mut cell_start = 0usize;
+        for (c, &cell_end) in self.p_next.iter().take(n_fc).enumerate() {
+            let (lo, hi) = (cell_start, cell_end as usize);
+            cell_start = hi;
+            let Some(points) = visit.get(lo..hi) else {
                 continue;
             };
-            // Pass 1, branch-free: every feature of the cells in range whose position passes
-            // the ratio circle `d2 <= rw2` (the only unpredictable test) goes to `hits`.
-            let mut n_hits = 0usize;
-            for fcy in fy0..=fy1 {
-                let row = fcy * fg.cols;
-                let a = self.f_starts.get(row + fx0).copied().unwrap_or(0) as usize;
-                let b = self.f_starts.get(row + fx1 + 1).copied().unwrap_or(0) as usize;
-                let (Some(xs), Some(ys)) = (self.f_x.get(a..b), self.f_y.get(a..b)) else {
-                    continue;
-                };
-                for (k, (&x, &y)) in xs.iter().zip(ys).enumerate() {
-                    // Same expression as the reference (feature minus point).
-                    let dx = x - px;
-                    let dy = y - py;
-                    let d2 = dx * dx + dy * dy;
-                    // `hits` has a slot per feature plus one: a point sees a feature once.
-                    if let Some(h) = self.hits.get_mut(n_hits) {
-                        *h = (a + k) as u32;
+            if points.is_empty() {
+                continue;
+            }
+            // The features of the 3x3 cells around this one, padded with far-away sentinels
+            // to a multiple of `NB_LANES` (they fail every circle test).
+            let (fcx, fcy) = (c % cols, c / cols);
+            let (x_lo_c, x_hi_c) = (fcx.saturating_sub(1), (fcx + 1).min(cols - 1));
+            let (y_lo_c, y_hi_c) = (fcy.saturating_sub(1), (fcy + 1).min(fg.rows - 1));
+            self.nb_x.clear();
+            self.nb_y.clear();
+            self.nb_slot.clear();
+            for fcy2 in y_lo_c..=y_hi_c {
+                let row = fcy2 * cols;
+                let a = self.f_starts.get(row + x_lo_c).copied().unwrap_or(0) as usize;
+                let b = self.f_starts.get(row + x_hi_c + 1).copied().unwrap_or(0) as usize;
+                if let (Some(xs), Some(ys)) = (self.f_x.get(a..b), self.f_y.get(a..b)) {
+                    self.nb_x.extend_from_slice(xs);
+                    self.nb_y.extend_from_slice(ys);
+                    self.nb_slot.extend(a as u32..b as u32);
+                }
+            }
+            while !self.nb_x.len().is_multiple_of(NB_LANES) {
+                self.nb_x.push(f32::INFINITY);
+                self.nb_y.push(f32::INFINITY);
+                self.nb_slot.push(u32::MAX);
+            }
+            for (k, v) in points.iter().enumerate() {
+                if let Some(ahead) = visit.get(lo + k + PREFETCH_AHEAD) {
+                    if let Some(d) = map_descriptors.get(ahead.map_index as usize) {
+                        prefetch_descriptor(d);
                     }
-                    n_hits += usize::from(d2 <= rw2);
                 }
-            }
-            if n_hits == 0 {
-                continue;
-            }
-            // Pass 2: the reference reaches a pair only through its cell tests (they pass for
-            // nearly every hit), then the own-circle flag.
-            let (cxu, cyu) = grid.cell_xy(px, py);
-            let c = cyu * grid.cols + cxu;
-            let (cx, cy) = (cxu as u32, cyu as u32);
-            self.cand_slot.clear();
-            self.cand_own.clear();
-            for &s in self.hits.get(..n_hits).unwrap_or(&[]) {
-                let (Some(&x), Some(&y), Some(&[a0, a1, b0, b1])) = (
-                    self.f_x.get(s as usize),
-                    self.f_y.get(s as usize),
-                    self.f_range.get(s as usize),
-                ) else {
+                let (px, py) = (v.x, v.y);
+                let (rw, r) = (v.rw, v.r);
+                let (rw2, rr) = (rw * rw, r * r);
+                // Conservative bound on |feature - point| for `d2 <= rw2` in f32, with slack for
+                // the rounding of the cell computations (performance only: the exact tests
+                // follow).
+                let reach = rw * 1.001 + 1e-3 + px.abs().max(py.abs()) * 1e-5;
+                let Some((fx0, fx1, fy0, fy1)) = fg.range(px, py, reach) else {
                     continue;
                 };
-                if cx >= a0
-                    && cx <= a1
-                    && cy >= b0
-                    && cy <= b1
-                    && grid.reaches(cx as usize, cy as usize, x, y)
-                {
-                    let dx = x - px;
-                    let dy = y - py;
-                    let d2 = dx * dx + dy * dy;
-                    self.cand_slot.push(s);
-                    self.cand_own.push(d2 <= rr);
+                let mut n_hits = 0usize;
+                if fx0 >= x_lo_c && fx1 <= x_hi_c && fy0 >= y_lo_c && fy1 <= y_hi_c {
+                    // Fast path: the cells in reach are among the 3x3 around the point's cell.
+                    // Testing more features than needed changes nothing: hits are exactly the
+                    // features that pass the circle test.
+                    for ((xs, ys), slots) in self
+                        .nb_x
+                        .chunks_exact(NB_LANES)
+                        .zip(self.nb_y.chunks_exact(NB_LANES))
+                        .zip(self.nb_slot.chunks_exact(NB_LANES))
+                    {
+                        let mut mask = 0u32;
+                        let mut d2s = [0.0f32; NB_LANES];
+                        for j in 0..NB_LANES {
+                            // Same expression as the reference (feature minus point).
+                            let dx = xs[j] - px;
+                            let dy = ys[j] - py;
+                            let d2 = dx * dx + dy * dy;
+                            d2s[j] = d2;
+                            mask |= u32::from(d2 <= rw2) << j;
+                        }
+                        while mask != 0 {
+                            let j = mask.trailing_zeros() as usize;
+                            mask &= mask - 1;
+                            if let (Some(h), Some(hd), Some(&s), Some(&d2)) = (
+                                self.hits.get_mut(n_hits),
+                                self.hit_d2.get_mut(n_hits),
+                                slots.get(j),
+                                d2s.get(j),
+                            ) {
+                                *h = s;
+                                *hd = d2;
+                                n_hits += 1;
+                            }
+                        }
+                    }
+                } else {
+                    // Pass 1, branch-free: every feature of the cells in range whose position
+                    // passes the ratio circle `d2 <= rw2` goes to `hits`.
+                    for fcy2 in fy0..=fy1 {
+                        let row = fcy2 * cols;
+                        let a = self.f_starts.get(row + fx0).copied().unwrap_or(0) as usize;
+                        let b = self.f_starts.get(row + fx1 + 1).copied().unwrap_or(0) as usize;
+                        let (Some(xs), Some(ys)) = (self.f_x.get(a..b), self.f_y.get(a..b)) else {
+                            continue;
+                        };
+                        for (k, (&x, &y)) in xs.iter().zip(ys).enumerate() {
+                            let dx = x - px;
+                            let dy = y - py;
+                            let d2 = dx * dx + dy * dy;
+                            // `hits` has a slot per feature plus one: a point sees a feature
+                            // once.
+                            if let (Some(h), Some(hd)) =
+                                (self.hits.get_mut(n_hits), self.hit_d2.get_mut(n_hits))
+                            {
+                                *h = (a + k) as u32;
+                                *hd = d2;
+                            }
+                            n_hits += usize::from(d2 <= rw2);
+                        }
+                    }
                 }
-            }
-            if self.cand_slot.is_empty() {
-                continue;
-            }
-            self.dists.clear();
-            distances_sq_into(pd, &self.f_desc, &self.cand_slot, &mut self.dists);
-            let key = ((c as u64) << 32) | pi as u64;
-            for ((&s, &own), &d) in self.cand_slot.iter().zip(&self.cand_own).zip(&self.dists) {
-                if let Some(st) = self.f_state.get_mut(s as usize) {
-                    st.push(key, d, own);
+                if n_hits == 0 {
+                    continue;
+                }
+                // Pass 2: the reference reaches a pair only through its cell tests (they pass for
+                // nearly every hit), then the own-circle flag. `reaches` with its per-cell terms
+                // hoisted (the same operations, so the same values).
+                let (cxu, cyu) = (v.cx as usize, v.cy as usize);
+                let (cx, cy) = (v.cx, v.cy);
+                let c = cyu * grid.cols + cxu;
+                let m = grid.cell_max_radius.get(c).copied().unwrap_or(-1.0);
+                if m.is_nan() || m < 0.0 {
+                    continue;
+                }
+                let y_lo = grid.y0 + cyu as f32 * grid.cell;
+                let x_lo = grid.x0 + cxu as f32 * grid.cell;
+                let y_hi = y_lo + grid.cell;
+                let x_hi = x_lo + grid.cell;
+                let reach2 = m * m * 1.0001 + 1e-3;
+                self.cand_slot.clear();
+                self.cand_own.clear();
+                for (&s, &d2) in self
+                    .hits
+                    .get(..n_hits)
+                    .unwrap_or(&[])
+                    .iter()
+                    .zip(self.hit_d2.get(..n_hits).unwrap_or(&[]))
+                {
+                    let (Some(&x), Some(&y), Some(&[a0, a1, b0, b1])) = (
+                        self.f_x.get(s as usize),
+                        self.f_y.get(s as usize),
+                        self.f_range.get(s as usize),
+                    ) else {
+                        continue;
+                    };
+                    let ddy = (y_lo - y).max(0.0).max(y - y_hi);
+                    let ddx = (x_lo - x).max(0.0).max(x - x_hi);
+                    if cx >= a0
+                        && cx <= a1
+                        && cy >= b0
+                        && cy <= b1
+                        && ddx * ddx + ddy * ddy <= reach2
+                    {
+                        self.cand_slot.push(s);
+                        self.cand_own.push(d2 <= rr);
+                    }
+                }
+                if self.cand_slot.is_empty() {
+                    continue;
+                }
+                let Some(pd) = map_descriptors.get(v.map_index as usize) else {
+                    continue;
+                };
+                self.dists.clear();
+                distances_sq_into(pd, &self.f_desc, &self.cand_slot, &mut self.dists);
+                let key = ((c as u64) << 32) | u64::from(v.pi);
+                for ((&s, &own), &d) in self.cand_slot.iter().zip(&self.cand_own).zip(&self.dists) {
+                    if let Some(st) = self.f_state.get_mut(s as usize) {
+                        st.push(key, d, own);
+                    }
                 }
             }
         }
-        std::hint::black_box(touched);
     }
+}
+
+/// One projected point in [`Matcher`]'s visiting order: position, ratio-circle and own radius,
+/// point-grid cell, projected and map index.
+#[derive(Debug, Clone, Copy)]
+struct VisitPoint {
+    x: f32,
+    y: f32,
+    rw: f32,
+    r: f32,
+    cx: u32,
+    cy: u32,
+    pi: u32,
+    map_index: u32,
+}
+
+impl VisitPoint {
+    const EMPTY: VisitPoint = VisitPoint {
+        x: 0.0,
+        y: 0.0,
+        rw: 0.0,
+        r: 0.0,
+        cx: 0,
+        cy: 0,
+        pi: 0,
+        map_index: u32::MAX,
+    };
 }
 
 /// Geometry of the feature grid (cells of at least `cell_size_px` over the features' bounds).
