@@ -477,8 +477,12 @@ pub(crate) fn raw_descriptor(
                 let dx = cdx[i];
                 let nx = ((ct0 * dx as f64 + sdy) * inv_sbp) as f32;
                 let ny = ((-st0 * dx as f64 + cdy) * inv_sbp) as f32;
-                let binx = floor_f32((nx as f64 - 0.5) as f32);
-                let biny = floor_f32((ny as f64 - 0.5) as f32);
+                // VLFeat computes `nx - 0.5` and `nx - (binx + 0.5)` in double and rounds to
+                // float; for float operands that is exactly the float operation (double has
+                // more than 2 * 24 + 2 bits, so the double rounding is innocuous), and
+                // `binx + 0.5` is exact in float (|binx| < 2^22)
+                let binx = floor_f32(nx - 0.5);
+                let biny = floor_f32(ny - 0.5);
                 // angle and angle0 are both in [0, 2 pi]
                 let mut theta = (cg[2 * i + 1] as f64 - angle0) as f32;
                 theta = if theta > two_pi {
@@ -490,8 +494,8 @@ pub(crate) fn raw_descriptor(
                 let nt = (theta as f64 * nt_scale) as f32;
                 // nt >= 0: truncation is floor
                 let bint = floor_f32(nt);
-                let rbinx = (nx as f64 - (binx as f64 + 0.5)) as f32;
-                let rbiny = (ny as f64 - (biny as f64 + 0.5)) as f32;
+                let rbinx = nx - (binx + 0.5);
+                let rbiny = ny - (biny + 0.5);
                 let rbint = nt - bint;
                 // bins -3..=1 reach the 4 x 4 grid (a NaN fails too); the padded grid has
                 // bins -3..=2, so every such sample writes its 2 x 2 cells without a test

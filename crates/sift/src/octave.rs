@@ -337,50 +337,69 @@ fn find_candidates_body(
 
 /// For columns `x0..x1` (`1 <= x0`, `x1 <= w - 1`, at most [`SCAN_BLOCK`]) of the middle row:
 /// whether the DoG value is a strict maximum `>= thr` or a strict minimum `<= neg_thr` of its
-/// 26 neighbours. Every comparison is evaluated (no early exit) so that the loop has no
-/// data-dependent branches; the DoG values are the same `b - a` differences as VLFeat's.
+/// 26 neighbours. The DoG values are the same `b - a` differences as VLFeat's; "greater than
+/// each of the 26" is decided as "greater than their maximum", taken row by row (3 columns of
+/// each of the 9 neighbouring rows), which is the same for finite values (DoG values of a
+/// finite image are finite). Branch-free, so that it vectorises.
 #[allow(clippy::needless_range_loop)]
 #[inline(always)]
-fn extrema_in_block<'a>(
-    levels: &[[&'a [f32]; 3]; 4],
+fn extrema_in_block(
+    levels: &[[&[f32]; 3]; 4],
     x0: usize,
     x1: usize,
     thr: f32,
     neg_thr: f32,
 ) -> [bool; SCAN_BLOCK] {
+    const PAD: usize = SCAN_BLOCK + 2;
     let mut flags = [false; SCAN_BLOCK];
     let len = x1 - x0;
-    // the 12 rows restricted to columns x0-1..x1+1: sample k has its neighbours at k..=k+2
-    let mut rows: [[&'a [f32]; 3]; 4] = [[&[]; 3]; 4];
-    for (dst, src) in rows.iter_mut().zip(levels) {
-        for (d, s) in dst.iter_mut().zip(src) {
-            match s.get(x0 - 1..x1 + 1) {
-                Some(v) => *d = v,
-                None => return flags,
+    // DoG rows of levels s-1, s, s+1 at rows y-1, y, y+1, columns x0-1..x1+1 (sample k has its
+    // neighbours at k..=k+2); lanes past the block stay 0 and are not used
+    let mut dog = [[[0f32; PAD]; 3]; 3];
+    for ds in 0..3 {
+        for dy in 0..3 {
+            let (Some(lo), Some(hi)) = (
+                levels[ds][dy].get(x0 - 1..x1 + 1),
+                levels[ds + 1][dy].get(x0 - 1..x1 + 1),
+            ) else {
+                return flags;
+            };
+            for ((d, &a), &b) in dog[ds][dy].iter_mut().zip(lo).zip(hi) {
+                *d = b - a;
+            }
+        }
+    }
+    // `if a > b` selects compile to single max/min instructions (no NaN handling needed)
+    let gt = |a: f32, b: f32| if a > b { a } else { b };
+    let lt = |a: f32, b: f32| if a < b { a } else { b };
+    let mut hi = [f32::NEG_INFINITY; SCAN_BLOCK];
+    let mut lo = [f32::INFINITY; SCAN_BLOCK];
+    for ds in 0..3 {
+        for dy in 0..3 {
+            let r = &dog[ds][dy];
+            if ds == 1 && dy == 1 {
+                for k in 0..SCAN_BLOCK {
+                    hi[k] = gt(gt(hi[k], r[k]), r[k + 2]);
+                    lo[k] = lt(lt(lo[k], r[k]), r[k + 2]);
+                }
+            } else {
+                for k in 0..SCAN_BLOCK {
+                    hi[k] = gt(gt(gt(hi[k], r[k]), r[k + 1]), r[k + 2]);
+                    lo[k] = lt(lt(lt(lo[k], r[k]), r[k + 1]), r[k + 2]);
+                }
             }
         }
     }
     for (k, f) in flags.iter_mut().enumerate().take(len) {
-        let v = rows[2][1][k + 1] - rows[1][1][k + 1];
+        let v = dog[1][1][k + 1];
         let is_max = v >= thr;
         let is_min = v <= neg_thr;
-        let mut gt = true;
-        let mut lt = true;
-        for ds in 0..3 {
-            for dy in 0..3 {
-                let (lo, hi) = (rows[ds][dy], rows[ds + 1][dy]);
-                for dx in 0..3 {
-                    if ds == 1 && dy == 1 && dx == 1 {
-                        continue;
-                    }
-                    let n = hi[k + dx] - lo[k + dx];
-                    gt &= v > n;
-                    lt &= v < n;
-                }
-            }
-        }
         // a maximum candidate is judged as a maximum only (as VLFeat's branch does)
-        *f = if is_max { gt } else { is_min && lt };
+        *f = if is_max {
+            v > hi[k]
+        } else {
+            is_min && v < lo[k]
+        };
     }
     flags
 }
@@ -727,6 +746,72 @@ mod tests {
                 }
                 if peak < 0.001 && w > 3 {
                     assert!(!plain.is_empty());
+                }
+            }
+        }
+    }
+
+    /// The scan against a direct transcription of VLFeat's `CHECK_NEIGHBORS` (26 strict
+    /// comparisons), on random DoG stacks with many ties (values on a coarse grid).
+    #[test]
+    fn candidate_scan_matches_vlfeat_neighbour_test() {
+        let mut rng = Rng(99);
+        for (w, rows, steps) in [(41, 12, 0.0f32), (70, 9, 64.0), (35, 20, 8.0)] {
+            let levels: Vec<Vec<f32>> = (0..4)
+                .map(|_| {
+                    (0..w * rows)
+                        .map(|_| {
+                            let v = 0.03 * rng.unit();
+                            if steps > 0.0 {
+                                (v * steps / 0.03).round() * (0.03 / steps)
+                            } else {
+                                v
+                            }
+                        })
+                        .collect()
+                })
+                .collect();
+            let dog = DogView {
+                g: [&levels[0], &levels[1], &levels[2], &levels[3]],
+                w,
+                first_row: 0,
+                rows,
+            };
+            for peak in [0.0001, 0.003] {
+                let thr = smallest_f32_at_least(0.8 * peak);
+                let mut want = Vec::new();
+                for y in 1..rows - 1 {
+                    for x in 1..w - 1 {
+                        let d = |ds: i32, dx: i32, dy: i32| {
+                            let at = |l: usize| {
+                                levels[l][(y as i32 + dy) as usize * w + (x as i32 + dx) as usize]
+                            };
+                            at((ds + 2) as usize) - at((ds + 1) as usize)
+                        };
+                        let v = d(0, 0, 0);
+                        let mut gt = v >= thr;
+                        let mut lt = v <= -thr;
+                        for ds in -1..=1 {
+                            for dy in -1..=1 {
+                                for dx in -1..=1 {
+                                    if (ds, dy, dx) != (0, 0, 0) {
+                                        gt &= v > d(ds, dx, dy);
+                                        lt &= v < d(ds, dx, dy);
+                                    }
+                                }
+                            }
+                        }
+                        if gt || (v < thr && lt) {
+                            want.push((x, y));
+                        }
+                    }
+                }
+                for isa in Isa::available() {
+                    let got: Vec<(usize, usize)> = find_candidates(isa, &dog, 0, rows, w, peak)
+                        .iter()
+                        .map(|c| (c.x, c.y))
+                        .collect();
+                    assert_eq!(got, want, "{} w={w} steps={steps} peak={peak}", isa.name());
                 }
             }
         }
