@@ -284,29 +284,11 @@ fn grid_dims(
 }
 
 impl Grid {
-    /// The grid's geometry only: bounds, cell size, the largest radius overall and per cell
-    /// (no per-point arrays). Points with a NaN radius are left out.
-    fn shape(
-        projected: &[ProjectedPoint],
-        radii: &[f32],
-        cell_size_px: f32,
-        ratio_radius_px: f32,
-    ) -> Grid {
-        let mut x_min = f32::INFINITY;
-        let mut y_min = f32::INFINITY;
-        let mut x_max = f32::NEG_INFINITY;
-        let mut y_max = f32::NEG_INFINITY;
-        let mut max_radius: f32 = 0.0;
-        for (p, &r) in projected.iter().zip(radii) {
-            if r.is_nan() {
-                continue;
-            }
-            x_min = x_min.min(p.pixel_px[0]);
-            y_min = y_min.min(p.pixel_px[1]);
-            x_max = x_max.max(p.pixel_px[0]);
-            y_max = y_max.max(p.pixel_px[1]);
-            max_radius = max_radius.max(r.max(ratio_radius_px));
-        }
+    /// A grid over `[x_min, y_min, x_max, y_max]` (empty if the bounds are empty) with every
+    /// cell's largest radius unset (`-1`): the geometry [`Grid::shape`] gives for points with
+    /// these bounds and this largest radius.
+    fn with_bounds(bounds: [f32; 4], max_radius: f32, cell_size_px: f32) -> Grid {
+        let [x_min, y_min, x_max, y_max] = bounds;
         let mut grid = Grid {
             x0: 0.0,
             y0: 0.0,
@@ -341,6 +323,36 @@ impl Grid {
         grid.cols = cols;
         grid.rows = rows;
         grid.cell_max_radius = vec![-1.0; cols * rows];
+        grid
+    }
+
+    /// The grid's geometry only: bounds, cell size, the largest radius overall and per cell
+    /// (no per-point arrays). Points with a NaN radius are left out.
+    fn shape(
+        projected: &[ProjectedPoint],
+        radii: &[f32],
+        cell_size_px: f32,
+        ratio_radius_px: f32,
+    ) -> Grid {
+        let mut x_min = f32::INFINITY;
+        let mut y_min = f32::INFINITY;
+        let mut x_max = f32::NEG_INFINITY;
+        let mut y_max = f32::NEG_INFINITY;
+        let mut max_radius: f32 = 0.0;
+        for (p, &r) in projected.iter().zip(radii) {
+            if r.is_nan() {
+                continue;
+            }
+            x_min = x_min.min(p.pixel_px[0]);
+            y_min = y_min.min(p.pixel_px[1]);
+            x_max = x_max.max(p.pixel_px[0]);
+            y_max = y_max.max(p.pixel_px[1]);
+            max_radius = max_radius.max(r.max(ratio_radius_px));
+        }
+        let mut grid = Grid::with_bounds([x_min, y_min, x_max, y_max], max_radius, cell_size_px);
+        if grid.cols == 0 {
+            return grid;
+        }
         for (p, &r) in projected.iter().zip(radii) {
             if r.is_nan() {
                 continue;
@@ -880,11 +892,14 @@ pub struct Matcher {
     f_range: Vec<[u32; 4]>,
     f_state: Vec<FeatureState>,
     keyed: Vec<(u32, u32)>,
+    /// Per entry of `keyed`: its point-grid cell range.
+    keyed_range: Vec<[u32; 4]>,
     f_next: Vec<u32>,
     fgeom: FeatureGeom,
     hits: Vec<u32>,
     /// Points: feature cell (`u32::MAX`: skipped), next free slot per cell, visiting order.
     p_cell: Vec<u32>,
+    p_gcell: Vec<[u32; 2]>,
     p_next: Vec<u32>,
     visit: Vec<VisitPoint>,
     hit_d2: Vec<f32>,
@@ -914,20 +929,35 @@ impl Matcher {
         cfg: &MatchConfig,
     ) -> Result<MatchResult, DetectError> {
         validate_inputs(projected, map_descriptors, features, cfg, &mut self.seen)?;
+        // One pass over the points: radii, the point grid's bounds and largest radius (as in
+        // `Grid::shape`), the count and the mean ratio radius.
         self.radii.clear();
-        self.radii.extend(
-            projected
-                .iter()
-                .map(|p| effective_radius(p, cfg.max_radius_px)),
-        );
-        let grid = Grid::shape(
-            projected,
-            &self.radii,
-            cfg.cell_size_px,
-            cfg.ratio_radius_px,
-        );
+        let mut x_min = f32::INFINITY;
+        let mut y_min = f32::INFINITY;
+        let mut x_max = f32::NEG_INFINITY;
+        let mut y_max = f32::NEG_INFINITY;
+        let mut max_radius: f32 = 0.0;
+        let (mut sum_rw, mut n_rw) = (0.0f64, 0usize);
+        for p in projected {
+            let r = effective_radius(p, cfg.max_radius_px);
+            self.radii.push(r);
+            if r.is_nan() {
+                continue;
+            }
+            x_min = x_min.min(p.pixel_px[0]);
+            y_min = y_min.min(p.pixel_px[1]);
+            x_max = x_max.max(p.pixel_px[0]);
+            y_max = y_max.max(p.pixel_px[1]);
+            let rw = r.max(cfg.ratio_radius_px);
+            max_radius = max_radius.max(rw);
+            sum_rw += f64::from(rw);
+            n_rw += 1;
+        }
+        // The point grid's geometry; its per-cell radii are filled by `scan_points`.
+        let mut grid =
+            Grid::with_bounds([x_min, y_min, x_max, y_max], max_radius, cfg.cell_size_px);
         let mut stats = MatchStats {
-            points_bucketed: self.radii.iter().filter(|r| !r.is_nan()).count() as u32,
+            points_bucketed: n_rw as u32,
             grid_cells: (grid.cols * grid.rows) as u32,
             ..MatchStats::default()
         };
@@ -937,17 +967,10 @@ impl Matcher {
         if grid.cols > 0 {
             // Feature cells a little larger than the points' typical ratio-circle radius: a
             // point then finds every feature in reach among the 3x3 cells around its own.
-            let (mut sum_rw, mut n_rw) = (0.0f64, 0usize);
-            for &r in &self.radii {
-                if !r.is_nan() {
-                    sum_rw += f64::from(r.max(cfg.ratio_radius_px));
-                    n_rw += 1;
-                }
-            }
             let mean_rw = (sum_rw / n_rw.max(1) as f64) as f32;
             let cell = (FEATURE_CELL_PER_RADIUS * mean_rw).max(MIN_FEATURE_CELL_PX);
             self.bucket_features(&grid, features, cell);
-            self.scan_points(&grid, projected, map_descriptors, cfg);
+            self.scan_points(&mut grid, projected, map_descriptors, cfg);
             for (k, st) in self.f_state.iter().enumerate() {
                 if st.inside_key == u64::MAX {
                     // No candidate inside its own circle: NoCandidate, no distance counted.
@@ -978,13 +1001,16 @@ impl Matcher {
         let mut y_min = f32::INFINITY;
         let mut x_max = f32::NEG_INFINITY;
         let mut y_max = f32::NEG_INFINITY;
+        self.keyed_range.clear();
         for (fi, kp) in features.keypoints.iter().enumerate() {
-            if grid.cell_range(kp.x_px, kp.y_px).is_some() {
+            if let Some((cx0, cx1, cy0, cy1)) = grid.cell_range(kp.x_px, kp.y_px) {
                 x_min = x_min.min(kp.x_px);
                 y_min = y_min.min(kp.y_px);
                 x_max = x_max.max(kp.x_px);
                 y_max = y_max.max(kp.y_px);
                 self.keyed.push((fi as u32, 0));
+                self.keyed_range
+                    .push([cx0 as u32, cx1 as u32, cy0 as u32, cy1 as u32]);
             }
         }
         let n = self.keyed.len();
@@ -1034,7 +1060,7 @@ impl Matcher {
         self.f_next.clear();
         self.f_next
             .extend_from_slice(self.f_starts.get(..n_cells).unwrap_or(&[]));
-        for &(fi, c) in &self.keyed {
+        for (&(fi, c), &range) in self.keyed.iter().zip(&self.keyed_range) {
             let (Some(kp), Some(desc), Some(slot)) = (
                 features.keypoints.get(fi as usize),
                 features.descriptors.get(fi as usize),
@@ -1044,9 +1070,6 @@ impl Matcher {
             };
             let s = *slot as usize;
             *slot += 1;
-            let Some((cx0, cx1, cy0, cy1)) = grid.cell_range(kp.x_px, kp.y_px) else {
-                continue;
-            };
             if let (Some(x), Some(y), Some(i), Some(d), Some(r)) = (
                 self.f_x.get_mut(s),
                 self.f_y.get_mut(s),
@@ -1058,7 +1081,7 @@ impl Matcher {
                 *y = kp.y_px;
                 *i = fi;
                 *d = *desc;
-                *r = [cx0 as u32, cx1 as u32, cy0 as u32, cy1 as u32];
+                *r = range;
             }
         }
     }
@@ -1074,7 +1097,7 @@ impl Matcher {
     /// candidates are ranked by `(distance, key)`, independent of it.
     fn scan_points(
         &mut self,
-        grid: &Grid,
+        grid: &mut Grid,
         projected: &[ProjectedPoint],
         map_descriptors: &[Descriptor],
         cfg: &MatchConfig,
@@ -1088,21 +1111,28 @@ impl Matcher {
         self.hit_d2.clear();
         self.hit_d2.resize(self.f_x.len() + 1, 0.0);
         let n_fc = fg.cols * fg.rows;
+        // Per point: its feature cell (`u32::MAX`: skipped) and point-grid cell; the point
+        // grid's largest radius per cell; counts per feature cell (p_next[c + 1]).
         self.p_cell.clear();
-        self.p_cell
-            .extend(projected.iter().zip(&self.radii).map(|(p, r)| {
-                if r.is_nan() {
-                    u32::MAX
-                } else {
-                    fg.cell_of(p.pixel_px[0], p.pixel_px[1]) as u32
-                }
-            }));
-        // Counting sort by feature cell: p_next[c] = points in cells < c.
+        self.p_gcell.clear();
         self.p_next.clear();
         self.p_next.resize(n_fc + 1, 0);
-        for &c in &self.p_cell {
-            if let Some(k) = self.p_next.get_mut(c as usize + 1) {
+        for (p, &r) in projected.iter().zip(&self.radii) {
+            if r.is_nan() {
+                self.p_cell.push(u32::MAX);
+                self.p_gcell.push([0, 0]);
+                continue;
+            }
+            let (px, py) = (p.pixel_px[0], p.pixel_px[1]);
+            let c = fg.cell_of(px, py);
+            self.p_cell.push(c as u32);
+            if let Some(k) = self.p_next.get_mut(c + 1) {
                 *k += 1;
+            }
+            let (gx, gy) = grid.cell_xy(px, py);
+            self.p_gcell.push([gx as u32, gy as u32]);
+            if let Some(m) = grid.cell_max_radius.get_mut(gy * grid.cols + gx) {
+                *m = m.max(r.max(cfg.ratio_radius_px));
             }
         }
         for i in 1..self.p_next.len() {
@@ -1111,9 +1141,10 @@ impl Matcher {
         let total = self.p_next.get(n_fc).copied().unwrap_or(0) as usize;
         self.visit.clear();
         self.visit.resize(total, VisitPoint::EMPTY);
-        for (pi, (&c, (p, &r))) in self
+        for (pi, ((&c, &[gx, gy]), (p, &r))) in self
             .p_cell
             .iter()
+            .zip(&self.p_gcell)
             .zip(projected.iter().zip(&self.radii))
             .enumerate()
         {
@@ -1124,15 +1155,14 @@ impl Matcher {
             *slot += 1;
             let (px, py) = (p.pixel_px[0], p.pixel_px[1]);
             let rw = r.max(cfg.ratio_radius_px);
-            let (gx, gy) = grid.cell_xy(px, py);
             if let Some(v) = self.visit.get_mut(s) {
                 *v = VisitPoint {
                     x: px,
                     y: py,
                     rw,
                     r,
-                    cx: gx as u32,
-                    cy: gy as u32,
+                    cx: gx,
+                    cy: gy,
                     pi: pi as u32,
                     map_index: p.map_index,
                 };
@@ -1173,6 +1203,29 @@ impl Matcher {
                 self.nb_y.push(f32::INFINITY);
                 self.nb_slot.push(u32::MAX);
             }
+            // The fast path below applies when the cells in a point's reach lie within these
+            // bounds (in cell units; infinite at the grid's edges, where the cell range is
+            // clamped anyway).
+            let k_lx = if fcx == 0 {
+                f32::NEG_INFINITY
+            } else {
+                (fcx - 1) as f32
+            };
+            let k_hx = if fcx + 2 >= cols {
+                f32::INFINITY
+            } else {
+                (fcx + 2) as f32
+            };
+            let k_ly = if fcy == 0 {
+                f32::NEG_INFINITY
+            } else {
+                (fcy - 1) as f32
+            };
+            let k_hy = if fcy + 2 >= fg.rows {
+                f32::INFINITY
+            } else {
+                (fcy + 2) as f32
+            };
             for (k, v) in points.iter().enumerate() {
                 if let Some(ahead) = visit.get(lo + k + PREFETCH_AHEAD) {
                     if let Some(d) = map_descriptors.get(ahead.map_index as usize) {
@@ -1186,28 +1239,33 @@ impl Matcher {
                 // the rounding of the cell computations (performance only: the exact tests
                 // follow).
                 let reach = rw * 1.001 + 1e-3 + px.abs().max(py.abs()) * 1e-5;
-                let Some((fx0, fx1, fy0, fy1)) = fg.range(px, py, reach) else {
-                    continue;
-                };
+                // The arguments of the floors in `fg.range`: `floor(v) >= k` when `v >= k`
+                // and `floor(v) <= k - 1` when `v < k` (integer k), so these tests imply that
+                // `fg.range` lies within the 3x3 cells (NaN fails them: general path).
+                let lx = (px - reach - fg.x0) * fg.inv_cell;
+                let hx = (px + reach - fg.x0) * fg.inv_cell;
+                let ly = (py - reach - fg.y0) * fg.inv_cell;
+                let hy = (py + reach - fg.y0) * fg.inv_cell;
                 let mut n_hits = 0usize;
-                if fx0 >= x_lo_c && fx1 <= x_hi_c && fy0 >= y_lo_c && fy1 <= y_hi_c {
+                if lx >= k_lx && hx < k_hx && ly >= k_ly && hy < k_hy {
                     // Fast path: the cells in reach are among the 3x3 around the point's cell.
                     // Testing more features than needed changes nothing: hits are exactly the
-                    // features that pass the circle test.
+                    // features that pass the circle test (and the cell tests below).
                     for ((xs, ys), slots) in self
                         .nb_x
                         .chunks_exact(NB_LANES)
                         .zip(self.nb_y.chunks_exact(NB_LANES))
                         .zip(self.nb_slot.chunks_exact(NB_LANES))
                     {
-                        let mut mask = 0u32;
                         let mut d2s = [0.0f32; NB_LANES];
-                        for j in 0..NB_LANES {
+                        for ((d2, &x), &y) in d2s.iter_mut().zip(xs).zip(ys) {
                             // Same expression as the reference (feature minus point).
-                            let dx = xs[j] - px;
-                            let dy = ys[j] - py;
-                            let d2 = dx * dx + dy * dy;
-                            d2s[j] = d2;
+                            let dx = x - px;
+                            let dy = y - py;
+                            *d2 = dx * dx + dy * dy;
+                        }
+                        let mut mask = 0u32;
+                        for (j, &d2) in d2s.iter().enumerate() {
                             mask |= u32::from(d2 <= rw2) << j;
                         }
                         while mask != 0 {
@@ -1226,8 +1284,11 @@ impl Matcher {
                         }
                     }
                 } else {
-                    // Pass 1, branch-free: every feature of the cells in range whose position
-                    // passes the ratio circle `d2 <= rw2` goes to `hits`.
+                    // General path, branch-free: every feature of the cells in range whose
+                    // position passes the ratio circle `d2 <= rw2` goes to `hits`.
+                    let Some((fx0, fx1, fy0, fy1)) = fg.range(px, py, reach) else {
+                        continue;
+                    };
                     for fcy2 in fy0..=fy1 {
                         let row = fcy2 * cols;
                         let a = self.f_starts.get(row + fx0).copied().unwrap_or(0) as usize;
