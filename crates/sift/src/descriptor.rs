@@ -5,6 +5,7 @@
 use std::f64::consts::PI;
 
 use crate::fastmath::{expn, expn_lookup, expn_split, fast_atan2_f, fast_sqrt_f};
+
 use crate::simd::{dispatch, Isa};
 use crate::Normalization;
 
@@ -66,6 +67,39 @@ pub(crate) fn floor_f32(x: f32) -> f32 {
 fn small_index(v: f32) -> u32 {
     const TWO_23: f32 = 8_388_608.0;
     (v + TWO_23).to_bits() - TWO_23.to_bits()
+}
+
+/// `floor` for the loops: the CPU's rounding instruction when `NATIVE` (the AVX2 copy, whose
+/// SSE4.1 `roundps` makes `f32::floor` one instruction), else [`floor_f32`] (the baseline has
+/// no rounding instruction, `f32::floor` would be a library call). The loops only floor values
+/// of magnitude well below 2^22, where both are exact.
+#[inline(always)]
+fn floor32<const NATIVE: bool>(x: f32) -> f32 {
+    if NATIVE {
+        x.floor()
+    } else {
+        floor_f32(x)
+    }
+}
+
+/// [`floor32`] for doubles ([`floor_f64`]; exact for the loops' `|x| < 2^51`).
+#[inline(always)]
+fn floor64<const NATIVE: bool>(x: f64) -> f64 {
+    if NATIVE {
+        x.floor()
+    } else {
+        floor_f64(x)
+    }
+}
+
+/// [`expn_split`] with the floor of [`floor64`] (the same result).
+#[inline(always)]
+fn expn_split_with<const NATIVE: bool>(x: f64) -> (u64, f64, bool) {
+    if NATIVE {
+        crate::fastmath::expn_split_native_floor(x)
+    } else {
+        expn_split(x)
+    }
 }
 
 /// `floor` of `x` as an integer-valued double, exact for `|x| < 2^51` (as [`floor_f32`], with
@@ -183,7 +217,7 @@ pub(crate) struct OctaveKeypoint {
 /// Up to four orientations (radians), the local maxima of the smoothed 36-bin histogram that
 /// reach 80 % of the highest one, in bin order. Returns how many were written.
 #[inline(always)]
-pub(crate) fn orientations(
+pub(crate) fn orientations<const NATIVE_FLOOR: bool>(
     level: &GradView<'_>,
     k: &OctaveKeypoint,
     angles: &mut [f64; 4],
@@ -232,9 +266,9 @@ pub(crate) fn orientations(
                 let dx = (x_first + i as i32) as f64 - k.x;
                 let r2 = dx * dx + dy * dy;
                 let fbin = NBINS as f64 * cg[2 * i + 1] as f64 / (2.0 * PI);
-                let bin = floor_f64(fbin - 0.5);
+                let bin = floor64::<NATIVE_FLOOR>(fbin - 0.5);
                 r2s[i] = r2;
-                (ei[i], er[i], eok[i]) = expn_split(r2 / den);
+                (ei[i], er[i], eok[i]) = expn_split_with::<NATIVE_FLOOR>(r2 / den);
                 bins[i] = bin;
                 rbins[i] = fbin - bin - 0.5;
             }
@@ -371,7 +405,7 @@ fn normalize_l2(d: &mut [f32; 128]) -> f32 {
 /// VLFeat's float descriptor (its own bin order: orientation fastest, then x, then y).
 /// Returns `false` (descriptor left zero) when the keypoint is outside the level.
 #[inline(always)]
-pub(crate) fn raw_descriptor(
+pub(crate) fn raw_descriptor<const NATIVE_FLOOR: bool>(
     level: &GradView<'_>,
     k: &OctaveKeypoint,
     angle0: f64,
@@ -481,8 +515,8 @@ pub(crate) fn raw_descriptor(
                 // float; for float operands that is exactly the float operation (double has
                 // more than 2 * 24 + 2 bits, so the double rounding is innocuous), and
                 // `binx + 0.5` is exact in float (|binx| < 2^22)
-                let binx = floor_f32(nx - 0.5);
-                let biny = floor_f32(ny - 0.5);
+                let binx = floor32::<NATIVE_FLOOR>(nx - 0.5);
+                let biny = floor32::<NATIVE_FLOOR>(ny - 0.5);
                 // angle and angle0 are both in [0, 2 pi]
                 let mut theta = (cg[2 * i + 1] as f64 - angle0) as f32;
                 theta = if theta > two_pi {
@@ -493,7 +527,7 @@ pub(crate) fn raw_descriptor(
                 theta = if theta < 0.0 { theta + two_pi } else { theta };
                 let nt = (theta as f64 * nt_scale) as f32;
                 // nt >= 0: truncation is floor
-                let bint = floor_f32(nt);
+                let bint = floor32::<NATIVE_FLOOR>(nt);
                 let rbinx = nx - (binx + 0.5);
                 let rbiny = ny - (biny + 0.5);
                 let rbint = nt - bint;
@@ -508,7 +542,8 @@ pub(crate) fn raw_descriptor(
                     -1
                 };
                 t0s[i] = small_index(bint.clamp(0.0, 8.0));
-                let (xi_, xr, xok) = expn_split((nx * nx + ny * ny) as f64 * inv_win_den);
+                let (xi_, xr, xok) =
+                    expn_split_with::<NATIVE_FLOOR>((nx * nx + ny * ny) as f64 * inv_win_den);
                 ei[i] = xi_;
                 er[i] = xr;
                 eok[i] = xok;
@@ -658,7 +693,7 @@ mod tests {
             sigma: 2.0,
         };
         let mut a = [0f64; 4];
-        let n = orientations(&level, &k, &mut a);
+        let n = orientations::<false>(&level, &k, &mut a);
         assert!(n >= 1);
         let d = a[0].min(2.0 * PI - a[0]);
         assert!(d < 0.1, "angle {}", a[0]);
@@ -667,7 +702,7 @@ mod tests {
         let mut g2 = vec![0f32; 2 * w * h];
         gradient_rows(Isa::PLAIN, &data, w, h, 0, 0, h, &mut g2, 1);
         let level = GradView { data: &g2, ..level };
-        let n = orientations(&level, &k, &mut a);
+        let n = orientations::<false>(&level, &k, &mut a);
         assert!(n >= 1);
         assert!((a[0] - PI / 2.0).abs() < 0.1, "angle {}", a[0]);
     }

@@ -54,6 +54,20 @@ pub(crate) fn expn_split(x: f64) -> (u64, f64, bool) {
     (i, r, in_range)
 }
 
+/// [`expn_split`] with `f64::floor` (one instruction where SSE4.1 is enabled, a library call
+/// otherwise): the same result.
+#[inline(always)]
+pub(crate) fn expn_split_native_floor(x: f64) -> (u64, f64, bool) {
+    const TWO_52: f64 = 4_503_599_627_370_496.0;
+    let in_range = !(x.is_nan() || x > EXPN_MAX);
+    let xs = x.max(0.0) * (EXPN_SZ as f64 / EXPN_MAX);
+    let xs = xs.min(EXPN_SZ as f64);
+    // xs in [0, 256]: the floor is exact and so is adding 2^52 to it
+    let f = xs.floor();
+    let i = (f + TWO_52).to_bits() - TWO_52.to_bits();
+    (i, xs - f, in_range)
+}
+
 /// The table part of VLFeat's `fast_expn` for the output of [`expn_split`].
 #[inline]
 pub(crate) fn expn_lookup(table: &[f64; EXPN_SZ + 1], i: u64, r: f64, in_range: bool) -> f64 {
@@ -177,6 +191,8 @@ mod tests {
             let a = fast_expn(t, x);
             let b = expn_lookup(t, i, r, ok);
             assert_eq!(a.to_bits(), b.to_bits(), "x={x}");
+            let (i2, r2, ok2) = expn_split_native_floor(x);
+            assert_eq!((i2, r2.to_bits(), ok2), (i, r.to_bits(), ok), "x={x}");
         }
     }
 

@@ -45,21 +45,29 @@ fn rows_per_task(rows: usize, threads: usize) -> usize {
     (rows / (threads * 4).max(1)).max(1)
 }
 
-/// Output values accumulated in registers at a time by [`accumulate`].
+/// Output values accumulated in registers at a time by [`accumulate`]: 8 vectors of partial
+/// sums, enough independent add chains to hide the add latency (SSE2: 4 lanes; AVX2: 8 lanes,
+/// a wider block). The block size does not change any result.
 const BLOCK: usize = 32;
+/// [`BLOCK`] for the AVX2 copy.
+const BLOCK_AVX2: usize = 64;
 
 /// `out[x] = sum_j taps[j] * src_j[x]`, the taps summed in order from 0.0 (VLFeat's order),
-/// where `src(j, x0, len)` is `src_j[x0..x0 + len]`. Works on blocks of [`BLOCK`] outputs so
+/// where `src(j, x0, len)` is `src_j[x0..x0 + len]`. Works on blocks of `B` outputs so
 /// that the partial sums stay in registers across taps instead of going through memory.
 #[inline(always)]
-fn accumulate<'a>(out: &mut [f32], taps: &[f32], src: impl Fn(usize, usize, usize) -> &'a [f32]) {
+fn accumulate<'a, const B: usize>(
+    out: &mut [f32],
+    taps: &[f32],
+    src: impl Fn(usize, usize, usize) -> &'a [f32],
+) {
     let n = out.len();
-    let mut blocks = out.chunks_exact_mut(BLOCK);
+    let mut blocks = out.chunks_exact_mut(B);
     for (bi, o) in blocks.by_ref().enumerate() {
-        let x0 = bi * BLOCK;
-        let mut acc = [0f32; BLOCK];
+        let x0 = bi * B;
+        let mut acc = [0f32; B];
         for (j, &c) in taps.iter().enumerate() {
-            let s = src(j, x0, BLOCK);
+            let s = src(j, x0, B);
             for (a, &v) in acc.iter_mut().zip(s) {
                 *a += v * c;
             }
@@ -104,15 +112,21 @@ pub(crate) fn vertical(
 dispatch! {
     /// Rows `r0..` of the vertical pass (as many as `out_rows` holds) over the band `src`.
     fn vertical_rows(src: &[f32], out_rows: &mut [f32], w: usize, r0: usize, k: &Kernel) =>
-        vertical_rows_body;
+        vertical_rows_body::<BLOCK>, avx2: vertical_rows_body::<BLOCK_AVX2>;
 }
 
 #[inline(always)]
-fn vertical_rows_body(src: &[f32], out_rows: &mut [f32], w: usize, r0: usize, k: &Kernel) {
+fn vertical_rows_body<const B: usize>(
+    src: &[f32],
+    out_rows: &mut [f32],
+    w: usize,
+    r0: usize,
+    k: &Kernel,
+) {
     let rows = src.len() / w;
     for (ri, out) in out_rows.chunks_exact_mut(w).enumerate() {
         let r = r0 + ri;
-        accumulate(out, &k.taps, |j, x0, len| {
+        accumulate::<B>(out, &k.taps, |j, x0, len| {
             let rr = (r + j).saturating_sub(k.radius).min(rows - 1);
             &src[rr * w + x0..rr * w + x0 + len]
         });
@@ -144,11 +158,16 @@ pub(crate) fn horizontal(
 dispatch! {
     /// The horizontal pass on whole rows (`in_rows` and `out_rows` of equal length).
     fn horizontal_rows(in_rows: &[f32], out_rows: &mut [f32], w: usize, k: &Kernel) =>
-        horizontal_rows_body;
+        horizontal_rows_body::<BLOCK>, avx2: horizontal_rows_body::<BLOCK_AVX2>;
 }
 
 #[inline(always)]
-fn horizontal_rows_body(in_rows: &[f32], out_rows: &mut [f32], w: usize, k: &Kernel) {
+fn horizontal_rows_body<const B: usize>(
+    in_rows: &[f32],
+    out_rows: &mut [f32],
+    w: usize,
+    k: &Kernel,
+) {
     let rad = k.radius;
     let mut pad = vec![0f32; w + 2 * rad];
     for (out, inp) in out_rows.chunks_exact_mut(w).zip(in_rows.chunks_exact(w)) {
@@ -157,7 +176,7 @@ fn horizontal_rows_body(in_rows: &[f32], out_rows: &mut [f32], w: usize, k: &Ker
         pad[rad..rad + w].copy_from_slice(inp);
         pad[rad + w..].fill(last);
         let pad = &pad;
-        accumulate(out, &k.taps, |j, x0, len| &pad[j + x0..j + x0 + len]);
+        accumulate::<B>(out, &k.taps, |j, x0, len| &pad[j + x0..j + x0 + len]);
     }
 }
 

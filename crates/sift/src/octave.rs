@@ -678,11 +678,13 @@ dispatch! {
         kp: &RawKeypoint,
         xper: f64,
         settings: DescribeSettings,
-    ) -> Vec<LevelFeature> => describe_body;
+    ) -> Vec<LevelFeature> => describe_body::<false>, avx2: describe_body::<true>;
 }
 
+/// `NATIVE_FLOOR`: floors by the CPU's rounding instruction (AVX2 copy), see
+/// `descriptor::floor32`; the same results.
 #[inline(always)]
-fn describe_body(
+fn describe_body<const NATIVE_FLOOR: bool>(
     level: &GradView<'_>,
     kp: &RawKeypoint,
     xper: f64,
@@ -697,13 +699,13 @@ fn describe_body(
     let n = if settings.upright {
         1
     } else {
-        descriptor::orientations(level, &ok, &mut angles)
+        descriptor::orientations::<NATIVE_FLOOR>(level, &ok, &mut angles)
     };
     let n = n.min(settings.max_orientations);
     let mut out = Vec::with_capacity(n);
     let mut raw = [0f32; 128];
     for &angle in &angles[..n] {
-        descriptor::raw_descriptor(level, &ok, angle, &mut raw);
+        descriptor::raw_descriptor::<NATIVE_FLOOR>(level, &ok, angle, &mut raw);
         out.push(LevelFeature {
             kp: *kp,
             angle: angle as f32,

@@ -75,11 +75,23 @@ impl Isa {
 
 /// Defines `fn $name(isa: Isa, args..) -> ret` that runs `$body(args..)` compiled either for
 /// the baseline or (x86_64, when `isa.avx2_fma()`) with AVX2 and FMA enabled. `$body` should be
-/// `#[inline(always)]` so that all of it is compiled into each copy.
+/// `#[inline(always)]` so that all of it is compiled into each copy. A second path after
+/// `avx2:` gives the AVX2 copy a different instantiation (e.g. a wider block of a generic
+/// body); it must compute the same results.
 macro_rules! dispatch {
     (
         $(#[$meta:meta])*
         $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? => $body:path;
+    ) => {
+        $crate::simd::dispatch! {
+            $(#[$meta])*
+            $vis fn $name($($arg: $ty),*) $(-> $ret)? => $body, avx2: $body;
+        }
+    };
+    (
+        $(#[$meta:meta])*
+        $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $(-> $ret:ty)? =>
+            $body:path, avx2: $avx_body:path;
     ) => {
         $(#[$meta])*
         #[allow(unsafe_code)]
@@ -88,7 +100,7 @@ macro_rules! dispatch {
             #[cfg(target_arch = "x86_64")]
             #[target_feature(enable = "avx2,fma")]
             fn avx2_fma($($arg: $ty),*) $(-> $ret)? {
-                $body($($arg),*)
+                $avx_body($($arg),*)
             }
             #[cfg(target_arch = "x86_64")]
             if isa.avx2_fma() {
