@@ -222,6 +222,15 @@ fn floor_f32(v: f32) -> f32 {
     }
 }
 
+/// `(floor(v).max(0) as usize).min(n - 1)`, the clamped cell of a coordinate in cell units
+/// (`n >= 1`), with one saturating conversion: for `v >= 0` truncation is `floor`, and
+/// negative and NaN values convert to 0, which the clamp gives too (a test checks it against
+/// the form with [`floor_f32`]).
+#[inline]
+fn cell_index(v: f32, n: usize) -> usize {
+    (v as usize).min(n.saturating_sub(1))
+}
+
 /// Gather descriptors into grid order when each is expected in at least this many distances.
 const GATHER_MIN_USES: f64 = 4.0;
 
@@ -463,8 +472,8 @@ impl Grid {
     /// Column and row of [`Grid::cell_of`].
     #[inline]
     fn cell_xy(&self, x: f32, y: f32) -> (usize, usize) {
-        let cx = (floor_f32((x - self.x0) * self.inv_cell).max(0.0) as usize).min(self.cols - 1);
-        let cy = (floor_f32((y - self.y0) * self.inv_cell).max(0.0) as usize).min(self.rows - 1);
+        let cx = cell_index((x - self.x0) * self.inv_cell, self.cols);
+        let cy = cell_index((y - self.y0) * self.inv_cell, self.rows);
         (cx, cy)
     }
 
@@ -1426,8 +1435,8 @@ impl FeatureGeom {
     /// Cell of a feature (clamped into the grid).
     #[inline]
     fn cell_of(&self, x: f32, y: f32) -> usize {
-        let cx = (floor_f32((x - self.x0) * self.inv_cell).max(0.0) as usize).min(self.cols - 1);
-        let cy = (floor_f32((y - self.y0) * self.inv_cell).max(0.0) as usize).min(self.rows - 1);
+        let cx = cell_index((x - self.x0) * self.inv_cell, self.cols);
+        let cy = cell_index((y - self.y0) * self.inv_cell, self.rows);
         cy * self.cols + cx
     }
 
@@ -1885,6 +1894,46 @@ mod tests {
             total_ambiguous > 1000,
             "and ties / ambiguity: {total_ambiguous}"
         );
+    }
+
+    #[test]
+    fn cell_index_equals_the_floor_form() {
+        let mut vals: Vec<f32> = vec![
+            0.0,
+            -0.0,
+            0.5,
+            -0.5,
+            -1.0,
+            -1.5,
+            1.0,
+            7.999_999,
+            8.0,
+            9.5,
+            1e9,
+            3e9,
+            -3e9,
+            f32::MAX,
+            f32::MIN,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NAN,
+            1e-45,
+            -1e-45,
+        ];
+        let mut s = 0x9E37_79B9_u64;
+        for _ in 0..100_000 {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            vals.push(f32::from_bits((s >> 16) as u32));
+            vals.push(((s >> 40) % 4096) as f32 / 16.0 - 8.0);
+        }
+        for v in vals {
+            for n in [1usize, 2, 9, 1000, 1 << 20] {
+                let want = (floor_f32(v).max(0.0) as usize).min(n - 1);
+                assert_eq!(cell_index(v, n), want, "{v:e}, {n}");
+            }
+        }
     }
 
     #[test]
