@@ -174,8 +174,31 @@ pub(crate) struct DescribeSettings {
     pub normalization: Normalization,
 }
 
+/// Fills rows `a..b` of the octave's base level into `out`, in parallel over blocks of rows.
+fn fill_base(
+    src: &BaseSource<'_>,
+    geom: &OctaveGeom,
+    a: usize,
+    b: usize,
+    out: &mut [f32],
+    threads: usize,
+) {
+    let w = geom.w;
+    if w == 0 || b <= a {
+        return;
+    }
+    let chunk = ((b - a) / (threads * 4)).max(8);
+    out[..(b - a) * w]
+        .par_chunks_mut(w * chunk)
+        .enumerate()
+        .for_each(|(ci, rows)| {
+            let ra = a + ci * chunk;
+            fill_base_rows(src, geom, ra, ra + rows.len() / w, rows);
+        });
+}
+
 /// Fills rows `a..b` of the octave's base level into `out`.
-fn fill_base(src: &BaseSource<'_>, geom: &OctaveGeom, a: usize, b: usize, out: &mut [f32]) {
+fn fill_base_rows(src: &BaseSource<'_>, geom: &OctaveGeom, a: usize, b: usize, out: &mut [f32]) {
     let w = geom.w;
     match src {
         BaseSource::Plane(p) => {
@@ -577,7 +600,7 @@ pub(crate) fn process_octave(
         {
             let (ring, temp) = (&mut bufs.ring, &mut bufs.temp);
             let p0 = &mut ring[slot(space.s_min)];
-            fill_base(src, geom, a, b, p0);
+            fill_base(src, geom, a, b, p0, threads);
             if let Some(k) = base_kernel {
                 gauss::vertical(isa, p0, temp, w, rows, k, threads);
                 gauss::horizontal(isa, temp, p0, w, rows, k, threads);
@@ -658,13 +681,20 @@ pub(crate) fn process_octave(
         }
         if let Some(nb) = next_base.as_deref_mut() {
             let lvl = &bufs.ring[slot(space.s_best())];
-            let ys = r0.div_ceil(2)..r1.div_ceil(2).min(nh);
-            for y2 in ys {
-                let src_row = &lvl[(2 * y2 - a) * w..(2 * y2 - a) * w + w];
-                let dst = &mut nb[y2 * nw..(y2 + 1) * nw];
-                for (x2, d) in dst.iter_mut().enumerate() {
-                    *d = src_row[2 * x2];
-                }
+            let (ya, yb) = (r0.div_ceil(2), r1.div_ceil(2).min(nh));
+            if ya < yb && nw > 0 {
+                nb[ya * nw..yb * nw]
+                    .par_chunks_mut(nw * 16)
+                    .enumerate()
+                    .for_each(|(ci, dst_rows)| {
+                        for (ri, dst) in dst_rows.chunks_exact_mut(nw).enumerate() {
+                            let y2 = ya + ci * 16 + ri;
+                            let src_row = &lvl[(2 * y2 - a) * w..(2 * y2 - a) * w + w];
+                            for (x2, d) in dst.iter_mut().enumerate() {
+                                *d = src_row[2 * x2];
+                            }
+                        }
+                    });
             }
         }
         r0 = r1;
