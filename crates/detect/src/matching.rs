@@ -210,9 +210,10 @@ struct Grid {
     gathered: bool,
 }
 
-/// `floor` without a libm call (x86-64's baseline has no SSE4.1 `roundss`); exact for
-/// |v| < 2^31, and callers only compare the result against the grid's bounds beyond that.
-#[inline]
+/// `floor` without a libm call; exact for |v| < 2^31. The grid code no longer needs it
+/// ([`cell_index`] and [`cell_span`] give the same cells without it); kept as the form they are
+/// tested against.
+#[cfg(test)]
 fn floor_f32(v: f32) -> f32 {
     let t = v as i32 as f32;
     if t > v {
@@ -229,6 +230,27 @@ fn floor_f32(v: f32) -> f32 {
 #[inline]
 fn cell_index(v: f32, n: usize) -> usize {
     (v as usize).min(n.saturating_sub(1))
+}
+
+/// The inclusive cell range `(cx0, cx1, cy0, cy1)` of the span `[lo_x, hi_x] x [lo_y, hi_y]`
+/// given in cell units, clamped into a `cols x rows` grid (`cols, rows >= 1`), `None` if it
+/// misses the grid. The same as flooring the four values, then `None` if `hi < 0` or
+/// `lo >= n`, then clamping (`floor(v) < 0` iff `v < 0`, `floor(v) >= n` iff `v >= n` for an
+/// integer n, and [`cell_index`] equals the clamped floor); NaN behaves as the floored form's
+/// 0 does. A test compares the two forms.
+#[inline]
+fn cell_span(v: [f32; 4], cols: usize, rows: usize) -> Option<(usize, usize, usize, usize)> {
+    let [lo_x, hi_x, lo_y, hi_y] = v;
+    let (c, r) = (cols as f32, rows as f32);
+    if hi_x < 0.0 || hi_y < 0.0 || lo_x >= c || lo_y >= r {
+        return None;
+    }
+    Some((
+        cell_index(lo_x, cols),
+        cell_index(hi_x, cols),
+        cell_index(lo_y, rows),
+        cell_index(hi_y, rows),
+    ))
 }
 
 /// Gather descriptors into grid order when each is expected in at least this many distances.
@@ -493,20 +515,16 @@ impl Grid {
         if !(x.is_finite() && y.is_finite()) || self.cols == 0 {
             return None;
         }
-        let r = self.max_radius;
-        let lo_x = floor_f32((x - r - self.x0) * self.inv_cell);
-        let hi_x = floor_f32((x + r - self.x0) * self.inv_cell);
-        let lo_y = floor_f32((y - r - self.y0) * self.inv_cell);
-        let hi_y = floor_f32((y + r - self.y0) * self.inv_cell);
-        let (cols, rows) = (self.cols as f32, self.rows as f32);
-        if hi_x < 0.0 || hi_y < 0.0 || lo_x >= cols || lo_y >= rows {
-            return None;
-        }
-        let cx0 = lo_x.max(0.0) as usize;
-        let cx1 = (hi_x.min(cols - 1.0)) as usize;
-        let cy0 = lo_y.max(0.0) as usize;
-        let cy1 = (hi_y.min(rows - 1.0)) as usize;
-        Some((cx0, cx1, cy0, cy1))
+        cell_span(
+            [
+                (x - self.max_radius - self.x0) * self.inv_cell,
+                (x + self.max_radius - self.x0) * self.inv_cell,
+                (y - self.max_radius - self.y0) * self.inv_cell,
+                (y + self.max_radius - self.y0) * self.inv_cell,
+            ],
+            self.cols,
+            self.rows,
+        )
     }
 
     /// Whether cell (cx, cy) may hold a point whose ratio circle contains (x, y): the cell's
@@ -1255,11 +1273,34 @@ impl Matcher {
                 let hx = (px + reach - fg.x0) * fg.inv_cell;
                 let ly = (py - reach - fg.y0) * fg.inv_cell;
                 let hy = (py + reach - fg.y0) * fg.inv_cell;
-                let mut n_hits = 0usize;
+                // The reference reaches a pair only through its cell tests on the point grid
+                // (they pass for nearly every hit), then the circle: the point's cell terms of
+                // `reaches`, hoisted (the same operations, so the same values).
+                let (cxu, cyu) = (v.cx as usize, v.cy as usize);
+                let c = cyu * grid.cols + cxu;
+                let m = grid.cell_max_radius.get(c).copied().unwrap_or(-1.0);
+                if m.is_nan() || m < 0.0 {
+                    // `reaches` fails for every feature: no candidate.
+                    continue;
+                }
+                let x_lo = grid.x0 + cxu as f32 * grid.cell;
+                let y_lo = grid.y0 + cyu as f32 * grid.cell;
+                let pc = PointCell {
+                    cx: v.cx,
+                    cy: v.cy,
+                    x_lo,
+                    x_hi: x_lo + grid.cell,
+                    y_lo,
+                    y_hi: y_lo + grid.cell,
+                    reach2: m * m * 1.0001 + 1e-3,
+                    rr,
+                };
+                self.cand_slot.clear();
+                self.cand_own.clear();
                 if lx >= k_lx && hx < k_hx && ly >= k_ly && hy < k_hy {
                     // Fast path: the cells in reach are among the 3x3 around the point's cell.
-                    // Testing more features than needed changes nothing: hits are exactly the
-                    // features that pass the circle test (and the cell tests below).
+                    // Testing more features than needed changes nothing: candidates are
+                    // exactly the features that pass the circle and the cell tests.
                     for ((xs, ys), slots) in self
                         .nb_x
                         .chunks_exact(NB_LANES)
@@ -1280,15 +1321,16 @@ impl Matcher {
                         while mask != 0 {
                             let j = mask.trailing_zeros() as usize;
                             mask &= mask - 1;
-                            if let (Some(h), Some(hd), Some(&s), Some(&d2)) = (
-                                self.hits.get_mut(n_hits),
-                                self.hit_d2.get_mut(n_hits),
-                                slots.get(j),
-                                d2s.get(j),
-                            ) {
-                                *h = s;
-                                *hd = d2;
-                                n_hits += 1;
+                            if let (Some(&s), Some(&d2)) = (slots.get(j), d2s.get(j)) {
+                                pc.accept(
+                                    s,
+                                    d2,
+                                    &self.f_x,
+                                    &self.f_y,
+                                    &self.f_range,
+                                    &mut self.cand_slot,
+                                    &mut self.cand_own,
+                                );
                             }
                         }
                     }
@@ -1298,6 +1340,7 @@ impl Matcher {
                     let Some((fx0, fx1, fy0, fy1)) = fg.range(px, py, reach) else {
                         continue;
                     };
+                    let mut n_hits = 0usize;
                     for fcy2 in fy0..=fy1 {
                         let row = fcy2 * cols;
                         let a = self.f_starts.get(row + fx0).copied().unwrap_or(0) as usize;
@@ -1320,51 +1363,22 @@ impl Matcher {
                             n_hits += usize::from(d2 <= rw2);
                         }
                     }
-                }
-                if n_hits == 0 {
-                    continue;
-                }
-                // Pass 2: the reference reaches a pair only through its cell tests (they pass for
-                // nearly every hit), then the own-circle flag. `reaches` with its per-cell terms
-                // hoisted (the same operations, so the same values).
-                let (cxu, cyu) = (v.cx as usize, v.cy as usize);
-                let (cx, cy) = (v.cx, v.cy);
-                let c = cyu * grid.cols + cxu;
-                let m = grid.cell_max_radius.get(c).copied().unwrap_or(-1.0);
-                if m.is_nan() || m < 0.0 {
-                    continue;
-                }
-                let y_lo = grid.y0 + cyu as f32 * grid.cell;
-                let x_lo = grid.x0 + cxu as f32 * grid.cell;
-                let y_hi = y_lo + grid.cell;
-                let x_hi = x_lo + grid.cell;
-                let reach2 = m * m * 1.0001 + 1e-3;
-                self.cand_slot.clear();
-                self.cand_own.clear();
-                for (&s, &d2) in self
-                    .hits
-                    .get(..n_hits)
-                    .unwrap_or(&[])
-                    .iter()
-                    .zip(self.hit_d2.get(..n_hits).unwrap_or(&[]))
-                {
-                    let (Some(&x), Some(&y), Some(&[a0, a1, b0, b1])) = (
-                        self.f_x.get(s as usize),
-                        self.f_y.get(s as usize),
-                        self.f_range.get(s as usize),
-                    ) else {
-                        continue;
-                    };
-                    let ddy = (y_lo - y).max(0.0).max(y - y_hi);
-                    let ddx = (x_lo - x).max(0.0).max(x - x_hi);
-                    if cx >= a0
-                        && cx <= a1
-                        && cy >= b0
-                        && cy <= b1
-                        && ddx * ddx + ddy * ddy <= reach2
+                    for (&s, &d2) in self
+                        .hits
+                        .get(..n_hits)
+                        .unwrap_or(&[])
+                        .iter()
+                        .zip(self.hit_d2.get(..n_hits).unwrap_or(&[]))
                     {
-                        self.cand_slot.push(s);
-                        self.cand_own.push(d2 <= rr);
+                        pc.accept(
+                            s,
+                            d2,
+                            &self.f_x,
+                            &self.f_y,
+                            &self.f_range,
+                            &mut self.cand_slot,
+                            &mut self.cand_own,
+                        );
                     }
                 }
                 if self.cand_slot.is_empty() {
@@ -1382,6 +1396,58 @@ impl Matcher {
                     }
                 }
             }
+        }
+    }
+}
+
+/// The terms of the reference's cell tests that depend only on a point's point-grid cell, and
+/// its squared own radius.
+struct PointCell {
+    cx: u32,
+    cy: u32,
+    x_lo: f32,
+    x_hi: f32,
+    y_lo: f32,
+    y_hi: f32,
+    /// `m² · 1.0001 + 1e-3` with `m` the cell's largest radius (as in `Grid::reaches`).
+    reach2: f32,
+    rr: f32,
+}
+
+impl PointCell {
+    /// Appends feature slot `s` (at squared pixel distance `d2`, inside the ratio circle) to
+    /// the candidates if the reference's cell tests pass for it: the point's cell is in the
+    /// feature's cell range and within the cell's largest radius of the feature
+    /// (`Grid::reaches` with the same operations); with its own-circle flag.
+    #[allow(clippy::too_many_arguments)]
+    #[inline(always)]
+    fn accept(
+        &self,
+        s: u32,
+        d2: f32,
+        f_x: &[f32],
+        f_y: &[f32],
+        f_range: &[[u32; 4]],
+        cand_slot: &mut Vec<u32>,
+        cand_own: &mut Vec<bool>,
+    ) {
+        let (Some(&x), Some(&y), Some(&[a0, a1, b0, b1])) = (
+            f_x.get(s as usize),
+            f_y.get(s as usize),
+            f_range.get(s as usize),
+        ) else {
+            return;
+        };
+        let ddy = (self.y_lo - y).max(0.0).max(y - self.y_hi);
+        let ddx = (self.x_lo - x).max(0.0).max(x - self.x_hi);
+        if self.cx >= a0
+            && self.cx <= a1
+            && self.cy >= b0
+            && self.cy <= b1
+            && ddx * ddx + ddy * ddy <= self.reach2
+        {
+            cand_slot.push(s);
+            cand_own.push(d2 <= self.rr);
         }
     }
 }
@@ -1448,20 +1514,16 @@ impl FeatureGeom {
         if self.cols == 0 {
             return None;
         }
-        let lo_x = floor_f32((x - r - self.x0) * self.inv_cell);
-        let hi_x = floor_f32((x + r - self.x0) * self.inv_cell);
-        let lo_y = floor_f32((y - r - self.y0) * self.inv_cell);
-        let hi_y = floor_f32((y + r - self.y0) * self.inv_cell);
-        let (cols, rows) = (self.cols as f32, self.rows as f32);
-        if !(hi_x >= 0.0 && hi_y >= 0.0 && lo_x < cols && lo_y < rows) {
-            return None;
-        }
-        Some((
-            lo_x.max(0.0) as usize,
-            hi_x.min(cols - 1.0) as usize,
-            lo_y.max(0.0) as usize,
-            hi_y.min(rows - 1.0) as usize,
-        ))
+        cell_span(
+            [
+                (x - r - self.x0) * self.inv_cell,
+                (x + r - self.x0) * self.inv_cell,
+                (y - r - self.y0) * self.inv_cell,
+                (y + r - self.y0) * self.inv_cell,
+            ],
+            self.cols,
+            self.rows,
+        )
     }
 }
 
@@ -1928,11 +1990,48 @@ mod tests {
             vals.push(f32::from_bits((s >> 16) as u32));
             vals.push(((s >> 40) % 4096) as f32 / 16.0 - 8.0);
         }
-        for v in vals {
+        for &v in &vals {
             for n in [1usize, 2, 9, 1000, 1 << 20] {
                 let want = (floor_f32(v).max(0.0) as usize).min(n - 1);
                 assert_eq!(cell_index(v, n), want, "{v:e}, {n}");
             }
+        }
+        // `cell_span` against the floored form of both former range functions.
+        let floored = |v: [f32; 4], cols: usize, rows: usize| {
+            let [lo_x, hi_x, lo_y, hi_y] = v.map(floor_f32);
+            let (c, r) = (cols as f32, rows as f32);
+            if !(hi_x >= 0.0 && hi_y >= 0.0 && lo_x < c && lo_y < r) {
+                return None;
+            }
+            Some((
+                lo_x.max(0.0) as usize,
+                hi_x.min(c - 1.0) as usize,
+                lo_y.max(0.0) as usize,
+                hi_y.min(r - 1.0) as usize,
+            ))
+        };
+        let floored_grid = |v: [f32; 4], cols: usize, rows: usize| {
+            let [lo_x, hi_x, lo_y, hi_y] = v.map(floor_f32);
+            let (c, r) = (cols as f32, rows as f32);
+            if hi_x < 0.0 || hi_y < 0.0 || lo_x >= c || lo_y >= r {
+                return None;
+            }
+            Some((
+                lo_x.max(0.0) as usize,
+                (hi_x.min(c - 1.0)) as usize,
+                lo_y.max(0.0) as usize,
+                (hi_y.min(r - 1.0)) as usize,
+            ))
+        };
+        for (k, w) in vals.windows(4).enumerate() {
+            let v = [w[0], w[1], w[2], w[3]];
+            let (cols, rows) = ([1usize, 3, 64, 1 << 20][k % 4], [1usize, 7, 100][k % 3]);
+            assert_eq!(cell_span(v, cols, rows), floored(v, cols, rows), "{v:?}");
+            assert_eq!(
+                cell_span(v, cols, rows),
+                floored_grid(v, cols, rows),
+                "{v:?}"
+            );
         }
     }
 
