@@ -238,13 +238,20 @@ pub(crate) fn orientations<const NATIVE_FLOOR: bool>(
     if xs_lo > xs_hi {
         return 0;
     }
-    let px0 = (xi + xs_lo) as usize;
-    let npx = (xs_hi - xs_lo + 1) as usize;
     let n = NBINS as i64;
     let mut s = OrientSamples::default();
     for ys in (-big_w).max(-yi)..=big_w.min(h - 1 - yi) {
         let row = level.row((yi + ys) as usize);
         let dy = (yi + ys) as f64 - k.y;
+        // only samples with dx^2 + dy^2 < lim are used: this row's columns within the
+        // circle, plus one column of margin (the exact test below decides)
+        let half = (lim - dy * dy).max(0.0).sqrt() + 1.0;
+        let x_lo = ((k.x - half).ceil() as i64).max(xi + xs_lo);
+        let x_hi = ((k.x + half).floor() as i64).min(xi + xs_hi);
+        if x_lo > x_hi {
+            continue;
+        }
+        let (px0, npx) = (x_lo as usize, (x_hi - x_lo + 1) as usize);
         let Some(seg) = row.get(2 * px0..2 * (px0 + npx)) else {
             // a row outside the gradient rows held: none of its samples is used
             continue;
@@ -261,7 +268,7 @@ pub(crate) fn orientations<const NATIVE_FLOOR: bool>(
                 &mut s.rbin[..cn],
             );
             // element-wise (vectorisable): distance, window argument, bin position
-            let x_first = (xi + xs_lo) as i32 + (ci * CHUNK) as i32;
+            let x_first = x_lo as i32 + (ci * CHUNK) as i32;
             for i in 0..cn {
                 let dx = (x_first + i as i32) as f64 - k.x;
                 let r2 = dx * dx + dy * dy;
@@ -314,6 +321,15 @@ pub(crate) fn orientations<const NATIVE_FLOOR: bool>(
     }
     n
 }
+
+/// Slack, rotated pixels (`c dx + off` units), of the descriptor's per-row sample range around
+/// the rotated square `|c dx + off| < 2.5 sbp`: a sample's float `nx * sbp` differs from the
+/// exact `c dx + off` by about 1e-5 at most (float rounding of `dx` and of `nx` < 10, times a
+/// bin size < 30), so a sample outside the widened square never reaches a bin, at any angle.
+const SLAB_SLACK: f64 = 1e-3;
+/// Margin, pixels, of the per-row column range (covers the rounding of the range's own
+/// double computation).
+const SLAB_MARGIN: f64 = 0.05;
 
 /// Samples of one row handled per pass of the descriptor loop.
 const CHUNK: usize = 32;
@@ -443,8 +459,9 @@ pub(crate) fn raw_descriptor<const NATIVE_FLOOR: bool>(
     let nt_scale = NBO as f64 / (2.0 * PI);
     let inv_win_den = 1.0 / win_den;
     // samples reach a bin only for nx, ny in [-2.5, 2.5): per row, the dx interval of that
-    // rotated square (plus one pixel of margin; the exact test below decides)
-    let lim = (half as f64 + 0.5) * sbp;
+    // rotated square, widened by SLAB_SLACK (rotated pixels, against the rounding of nx, ny,
+    // whatever the angle) and SLAB_MARGIN (pixels); the exact test below decides
+    let lim = (half as f64 + 0.5) * sbp + SLAB_SLACK;
     let slab = |c: f64, off: f64| -> (f64, f64) {
         // { dx : -lim <= c dx + off < lim }
         if c.abs() < 1e-12 {
@@ -465,7 +482,8 @@ pub(crate) fn raw_descriptor<const NATIVE_FLOOR: bool>(
         let row = level.row((yi + dyi) as usize);
         let (a1, b1) = slab(ct0, sdy);
         let (a2, b2) = slab(-st0, cdy);
-        let (lo, hi) = (a1.max(a2) - 1.0, b1.min(b2) + 1.0);
+        // (a margin of 0.05 pixel covers the rounding of nx, ny, many orders of magnitude)
+        let (lo, hi) = (a1.max(a2) - SLAB_MARGIN, b1.min(b2) + SLAB_MARGIN);
         if lo > hi {
             continue;
         }
@@ -672,6 +690,131 @@ mod tests {
         assert_eq!(out[8], 255); // 512 * sqrt(0.75) = 443 -> clamped
         let zero = finalize(&[0f32; 128], Normalization::L1Root);
         assert!(zero.iter().all(|&v| v == 0));
+    }
+
+    /// VLFeat's descriptor loop written plainly: every sample of the (2W+1)^2 window, tested
+    /// one by one, accumulated in scan order; the same per-sample formulas (VLFeat's double
+    /// arithmetic, `fast_expn`, the reciprocal of `sbp`).
+    fn reference_descriptor(level: &GradView<'_>, k: &OctaveKeypoint, angle0: f64) -> [f32; 128] {
+        let mut d = [0f32; 128];
+        let (w, h) = (level.width as i64, level.height as i64);
+        let (xi, yi) = ((k.x + 0.5) as i64, (k.y + 0.5) as i64);
+        if xi < 0 || xi >= w || yi < 0 || yi >= h - 1 {
+            return d;
+        }
+        let (st0, ct0) = (angle0.sin(), angle0.cos());
+        let sbp = MAGNIF * k.sigma + f64::EPSILON;
+        let inv_sbp = 1.0 / sbp;
+        let big_w = (std::f64::consts::SQRT_2 * sbp * 2.5 + 0.5).floor() as i64;
+        let table = expn();
+        let two_pi = (2.0 * PI) as f32;
+        for dyi in (-big_w).max(1 - yi)..=big_w.min(h - yi - 2) {
+            for dxi in (-big_w).max(1 - xi)..=big_w.min(w - xi - 2) {
+                let row = level.row((yi + dyi) as usize);
+                let px = (xi + dxi) as usize;
+                let (Some(&m), Some(&ang)) = (row.get(2 * px), row.get(2 * px + 1)) else {
+                    continue;
+                };
+                let dx = ((xi + dxi) as f64 - k.x) as f32;
+                let dy = ((yi + dyi) as f64 - k.y) as f32;
+                let nx = ((ct0 * dx as f64 + st0 * dy as f64) * inv_sbp) as f32;
+                let ny = ((-st0 * dx as f64 + ct0 * dy as f64) * inv_sbp) as f32;
+                let nt_f = {
+                    let mut t = (ang as f64 - angle0) as f32;
+                    if t > two_pi {
+                        t -= two_pi;
+                    }
+                    if t < 0.0 {
+                        t += two_pi;
+                    }
+                    (t as f64 * (8.0 / (2.0 * PI))) as f32
+                };
+                let win =
+                    crate::fastmath::fast_expn(table, (nx * nx + ny * ny) as f64 / 8.0) as f32;
+                let binx = ((nx as f64 - 0.5) as f32).floor();
+                let biny = ((ny as f64 - 0.5) as f32).floor();
+                let bint = nt_f.floor();
+                let rbinx = (nx as f64 - (binx as f64 + 0.5)) as f32;
+                let rbiny = (ny as f64 - (biny as f64 + 0.5)) as f32;
+                let rbint = nt_f - bint;
+                for dbinx in 0..2 {
+                    for dbiny in 0..2 {
+                        for dbint in 0..2 {
+                            let (bx, by, bt) = (
+                                binx as i32 + dbinx,
+                                biny as i32 + dbiny,
+                                bint as i32 + dbint,
+                            );
+                            if (-2..2).contains(&bx) && (-2..2).contains(&by) {
+                                let wgt = win
+                                    * m
+                                    * (1.0 - dbinx as f32 - rbinx).abs()
+                                    * (1.0 - dbiny as f32 - rbiny).abs()
+                                    * (1.0 - dbint as f32 - rbint).abs();
+                                let idx = 8 * 4 * (by + 2) as usize
+                                    + 8 * (bx + 2) as usize
+                                    + (bt as usize % 8);
+                                d[idx] += wgt;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+        normalize_l2(&mut d);
+        for v in d.iter_mut() {
+            if (*v as f64) > 0.2 {
+                *v = 0.2f64 as f32;
+            }
+        }
+        normalize_l2(&mut d);
+        d
+    }
+
+    /// The chunked, range-restricted descriptor loops (both floor variants) give the plain
+    /// loop's bits on random gradients, scales, positions and angles (including angles near
+    /// multiples of pi/2, where the per-row ranges are degenerate).
+    #[test]
+    fn descriptor_matches_the_plain_loop() {
+        let mut rng = crate::simd::test_rng::Rng(31337);
+        let (w, h) = (90, 80);
+        let img: Vec<f32> = (0..w * h).map(|_| rng.unit()).collect();
+        let mut g = vec![0f32; 2 * w * h];
+        gradient_rows(Isa::PLAIN, &img, w, h, 0, 0, h, &mut g, 1);
+        let level = GradView {
+            data: &g,
+            width: w,
+            height: h,
+            first_row: 0,
+        };
+        for i in 0..1000 {
+            let k = OctaveKeypoint {
+                x: rng.range(-1.0, w as f64 + 1.0),
+                y: rng.range(-1.0, h as f64 + 1.0),
+                sigma: rng.range(1.0, 6.0),
+            };
+            let angle = match i % 4 {
+                0 => rng.range(0.0, 2.0 * PI),
+                1 => (i % 8) as f64 * PI / 4.0,
+                2 => (i % 8) as f64 * PI / 4.0 + rng.range(-1e-6, 1e-6),
+                _ => (i % 8) as f64 * PI / 4.0 + rng.range(-1e-3, 1e-3),
+            }
+            .rem_euclid(2.0 * PI);
+            let want = reference_descriptor(&level, &k, angle);
+            let mut got = [0f32; 128];
+            raw_descriptor::<false>(&level, &k, angle, &mut got);
+            assert_eq!(
+                got.map(f32::to_bits),
+                want.map(f32::to_bits),
+                "k={k:?} a={angle}"
+            );
+            raw_descriptor::<true>(&level, &k, angle, &mut got);
+            assert_eq!(
+                got.map(f32::to_bits),
+                want.map(f32::to_bits),
+                "k={k:?} a={angle}"
+            );
+        }
     }
 
     #[test]
