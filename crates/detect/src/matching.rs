@@ -873,20 +873,27 @@ impl FeatureState {
         candidates: 0,
     };
 
+    /// Folds in a candidate (the same updates as comparing `(d, key)` tuples with branches,
+    /// written as selects on `(d << 64) | key`, which orders like the tuple).
     #[inline]
     fn push(&mut self, key: u64, d: u32, own: bool) {
         self.candidates += 1;
-        if (d, key) < (self.best_d, self.best_key) {
-            self.second_d = self.best_d;
-            self.best_d = d;
-            self.best_key = key;
-        } else if d < self.second_d {
-            self.second_d = d;
-        }
-        if own && (d, key) < (self.inside_d, self.inside_key) {
-            self.inside_d = d;
-            self.inside_key = key;
-        }
+        let cand = (u128::from(d) << 64) | u128::from(key);
+        let best = (u128::from(self.best_d) << 64) | u128::from(self.best_key);
+        let inside = (u128::from(self.inside_d) << 64) | u128::from(self.inside_key);
+        let lt = cand < best;
+        // Better than the best: the old best becomes second; else the second may improve.
+        self.second_d = if lt {
+            self.best_d
+        } else {
+            self.second_d.min(d)
+        };
+        let new_best = if lt { cand } else { best };
+        self.best_d = (new_best >> 64) as u32;
+        self.best_key = new_best as u64;
+        let new_inside = if own && cand < inside { cand } else { inside };
+        self.inside_d = (new_inside >> 64) as u32;
+        self.inside_key = new_inside as u64;
     }
 }
 
