@@ -87,9 +87,11 @@ fn accumulate<'a, const B: usize>(
     }
 }
 
-/// Vertical pass: `dst[r] = sum_k taps[k] * src[clamp(r + k - radius)]`, rows clamped to the band.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn vertical(
+/// Both passes: `dst = horizontal(vertical(src))` (rows and columns clamped to the band), row
+/// by row: each row's vertical result goes into a padded row buffer and is smoothed
+/// horizontally from there, so no intermediate plane is written and read back, and there is
+/// one parallel section instead of two. Same operations, same order as the two passes.
+pub(crate) fn smooth(
     isa: Isa,
     src: &[f32],
     dst: &mut [f32],
@@ -106,17 +108,17 @@ pub(crate) fn vertical(
     let chunk = rows_per_task(rows, threads);
     dst.par_chunks_mut(w * chunk)
         .enumerate()
-        .for_each(|(ci, out_rows)| vertical_rows(isa, src, out_rows, w, ci * chunk, k));
+        .for_each(|(ci, out_rows)| smooth_rows(isa, src, out_rows, w, ci * chunk, k));
 }
 
 dispatch! {
-    /// Rows `r0..` of the vertical pass (as many as `out_rows` holds) over the band `src`.
-    fn vertical_rows(src: &[f32], out_rows: &mut [f32], w: usize, r0: usize, k: &Kernel) =>
-        vertical_rows_body::<BLOCK>, avx2: vertical_rows_body::<BLOCK_AVX2>;
+    /// Rows `r0..` of [`smooth`] (as many as `out_rows` holds) over the band `src`.
+    fn smooth_rows(src: &[f32], out_rows: &mut [f32], w: usize, r0: usize, k: &Kernel) =>
+        smooth_rows_body::<BLOCK>, avx2: smooth_rows_body::<BLOCK_AVX2>;
 }
 
 #[inline(always)]
-fn vertical_rows_body<const B: usize>(
+fn smooth_rows_body<const B: usize>(
     src: &[f32],
     out_rows: &mut [f32],
     w: usize,
@@ -124,57 +126,19 @@ fn vertical_rows_body<const B: usize>(
     k: &Kernel,
 ) {
     let rows = src.len() / w;
-    for (ri, out) in out_rows.chunks_exact_mut(w).enumerate() {
-        let r = r0 + ri;
-        accumulate::<B>(out, &k.taps, |j, x0, len| {
-            let rr = (r + j).saturating_sub(k.radius).min(rows - 1);
-            &src[rr * w + x0..rr * w + x0 + len]
-        });
-    }
-}
-
-/// Horizontal pass: `dst[x] = sum_k taps[k] * src[clamp(x + k - radius)]` on every row.
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn horizontal(
-    isa: Isa,
-    src: &[f32],
-    dst: &mut [f32],
-    w: usize,
-    rows: usize,
-    k: &Kernel,
-    threads: usize,
-) {
-    if w == 0 || rows == 0 {
-        return;
-    }
-    let n = w * rows;
-    let (src, dst) = (&src[..n], &mut dst[..n]);
-    let chunk = rows_per_task(rows, threads);
-    dst.par_chunks_mut(w * chunk)
-        .zip(src.par_chunks(w * chunk))
-        .for_each(|(out_rows, in_rows)| horizontal_rows(isa, in_rows, out_rows, w, k));
-}
-
-dispatch! {
-    /// The horizontal pass on whole rows (`in_rows` and `out_rows` of equal length).
-    fn horizontal_rows(in_rows: &[f32], out_rows: &mut [f32], w: usize, k: &Kernel) =>
-        horizontal_rows_body::<BLOCK>, avx2: horizontal_rows_body::<BLOCK_AVX2>;
-}
-
-#[inline(always)]
-fn horizontal_rows_body<const B: usize>(
-    in_rows: &[f32],
-    out_rows: &mut [f32],
-    w: usize,
-    k: &Kernel,
-) {
     let rad = k.radius;
     let mut pad = vec![0f32; w + 2 * rad];
-    for (out, inp) in out_rows.chunks_exact_mut(w).zip(in_rows.chunks_exact(w)) {
-        let (first, last) = (inp[0], inp[w - 1]);
+    for (ri, out) in out_rows.chunks_exact_mut(w).enumerate() {
+        let r = r0 + ri;
+        // vertical: `pad[rad + x] = sum_j taps[j] * src[clamp(r + j - rad)][x]`
+        accumulate::<B>(&mut pad[rad..rad + w], &k.taps, |j, x0, len| {
+            let rr = (r + j).saturating_sub(rad).min(rows - 1);
+            &src[rr * w + x0..rr * w + x0 + len]
+        });
+        let (first, last) = (pad[rad], pad[rad + w - 1]);
         pad[..rad].fill(first);
-        pad[rad..rad + w].copy_from_slice(inp);
         pad[rad + w..].fill(last);
+        // horizontal, columns clamped through the padding
         let pad = &pad;
         accumulate::<B>(out, &k.taps, |j, x0, len| &pad[j + x0..j + x0 + len]);
     }
@@ -235,10 +199,8 @@ mod tests {
         for isa in Isa::available() {
             for threads in [1, 3] {
                 let k = Kernel::new(1.7);
-                let mut tmp = vec![0f32; w * h];
                 let mut out = vec![0f32; w * h];
-                vertical(isa, &img, &mut tmp, w, h, &k, threads);
-                horizontal(isa, &tmp, &mut out, w, h, &k, threads);
+                smooth(isa, &img, &mut out, w, h, &k, threads);
                 assert_eq!(out, reference(&img, w, h, &k), "{}", isa.name());
             }
         }
@@ -249,10 +211,8 @@ mod tests {
         let (w, h) = (5, 4);
         let img = vec![0.5f32; w * h];
         let k = Kernel::new(2.5);
-        let mut tmp = vec![0f32; w * h];
         let mut out = vec![0f32; w * h];
-        vertical(Isa::PLAIN, &img, &mut tmp, w, h, &k, 1);
-        horizontal(Isa::PLAIN, &tmp, &mut out, w, h, &k, 1);
+        smooth(Isa::PLAIN, &img, &mut out, w, h, &k, 1);
         assert!(out.iter().all(|v| (v - 0.5).abs() < 1e-6));
     }
 
@@ -266,22 +226,17 @@ mod tests {
             for sigma in [0.4, 1.249, 1.226, 1.545, 1.946, 2.452, 3.09] {
                 let k = Kernel::new(sigma);
                 let run = |isa: Isa| {
-                    let mut tmp = vec![0f32; w * h];
                     let mut out = vec![0f32; w * h];
-                    vertical(isa, &img, &mut tmp, w, h, &k, 2);
-                    horizontal(isa, &tmp, &mut out, w, h, &k, 2);
-                    (tmp, out)
+                    smooth(isa, &img, &mut out, w, h, &k, 2);
+                    out
                 };
                 let plain = run(Isa::PLAIN);
+                assert_eq!(plain, reference(&img, w, h, &k));
                 for isa in Isa::available() {
-                    let (t, o) = run(isa);
-                    assert!(t
-                        .iter()
-                        .zip(&plain.0)
-                        .all(|(a, b)| a.to_bits() == b.to_bits()));
+                    let o = run(isa);
                     assert!(o
                         .iter()
-                        .zip(&plain.1)
+                        .zip(&plain)
                         .all(|(a, b)| a.to_bits() == b.to_bits()));
                 }
             }

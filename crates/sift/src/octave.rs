@@ -602,16 +602,21 @@ pub(crate) fn process_octave(
             let p0 = &mut ring[slot(space.s_min)];
             fill_base(src, geom, a, b, p0, threads);
             if let Some(k) = base_kernel {
-                gauss::vertical(isa, p0, temp, w, rows, k, threads);
-                gauss::horizontal(isa, temp, p0, w, rows, k, threads);
+                gauss::smooth(isa, p0, temp, w, rows, k, threads);
+                std::mem::swap(p0, temp);
             }
         }
         let smooth_level = |bufs: &mut BandBuffers, lvl: i32| {
             let k = &space.level_kernels[(lvl - space.s_min - 1) as usize];
             let (src_i, dst_i) = (slot(lvl - 1), slot(lvl));
-            let BandBuffers { ring, temp, .. } = bufs;
-            gauss::vertical(isa, &ring[src_i], temp, w, rows, k, threads);
-            gauss::horizontal(isa, temp, &mut ring[dst_i], w, rows, k, threads);
+            let (s_lo, s_hi) = (src_i.min(dst_i), src_i.max(dst_i));
+            let (lo, hi) = bufs.ring.split_at_mut(s_hi);
+            let (src, dst) = if src_i < dst_i {
+                (&lo[s_lo], &mut hi[0])
+            } else {
+                (&hi[0], &mut lo[s_lo])
+            };
+            gauss::smooth(isa, src, dst, w, rows, k, threads);
         };
         for lvl in space.s_min + 1..=(space.s_min + 3).min(space.s_max) {
             smooth_level(bufs, lvl);
