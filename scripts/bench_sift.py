@@ -60,7 +60,8 @@ def main() -> None:
             theirs = json.loads(subprocess.check_output(
                 [sys.executable, "-c", CV_CODE, str(path), str(threads), str(reps)], text=True).strip().splitlines()[-1])
             rows.append((size, threads, ours, theirs))
-            print(f"{size} threads={threads}: mapdelta-sift {ours['median_s']:.3f} s ({ours['features']} feat, "
+            print(f"{size} threads={threads}: mapdelta-sift [{ours.get('simd', '?')}, digest {ours.get('digest', '?')}] "
+                  f"{ours['median_s']:.3f} s ({ours['features']} feat, "
                   f"{ours['peak_rss_mib']:.0f} MiB) | {theirs['impl']} {theirs['median_s']:.3f} s "
                   f"({theirs['features']} feat, {theirs['peak_rss_mib']:.0f} MiB) | time ratio ours/opencv "
                   f"{ours['median_s'] / theirs['median_s']:.2f} (CPU {ours['cpu_s']:.2f} s vs {theirs['cpu_s']:.2f} s, "

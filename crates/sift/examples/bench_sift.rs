@@ -5,7 +5,8 @@
 //! `--width/--height` resize the decoded image first (e.g. 3840x2160 from a 1280x720 frame).
 //! The reported peak memory is the process's `VmHWM` (Linux); `digest` is an FNV-1a hash of
 //! every keypoint, descriptor byte and response of the last run (equal digests = identical
-//! output, e.g. before and after a speed change).
+//! output, e.g. before and after a speed change); `simd` is the compiled copy of the hot loops
+//! in use (`avx2+fma` or `baseline`).
 
 use std::path::Path;
 use std::time::Instant;
@@ -86,7 +87,8 @@ fn main() -> Result<(), String> {
     times.sort_by(f64::total_cmp);
     cpu.sort_by(f64::total_cmp);
     println!(
-        "{{\"impl\":\"mapdelta-sift\",\"width\":{},\"height\":{},\"threads\":{},\"features\":{},\"digest\":\"{:016x}\",\"median_s\":{:.4},\"min_s\":{:.4},\"cpu_s\":{:.3},\"peak_rss_mib\":{:.1}}}",
+        "{{\"impl\":\"mapdelta-sift\",\"simd\":\"{}\",\"width\":{},\"height\":{},\"threads\":{},\"features\":{},\"digest\":\"{:016x}\",\"median_s\":{:.4},\"min_s\":{:.4},\"cpu_s\":{:.3},\"peak_rss_mib\":{:.1}}}",
+        ex.simd_path(),
         img.width(),
         img.height(),
         threads,

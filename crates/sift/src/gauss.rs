@@ -50,6 +50,7 @@ fn rows_per_task(rows: usize, threads: usize) -> usize {
 /// a wider block). The block size does not change any result.
 const BLOCK: usize = 32;
 /// [`BLOCK`] for the AVX2 copy.
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const BLOCK_AVX2: usize = 64;
 
 /// `out[x] = sum_j taps[j] * src_j[x]`, the taps summed in order from 0.0 (VLFeat's order),
