@@ -47,8 +47,13 @@ fn rows_per_task(rows: usize, threads: usize) -> usize {
 
 /// Output values accumulated in registers at a time by [`accumulate`]: 8 vectors of partial
 /// sums, enough independent add chains to hide the add latency (SSE2: 4 lanes; AVX2: 8 lanes,
-/// a wider block). The block size does not change any result.
-const BLOCK: usize = 32;
+/// a wider block; aarch64 NEON: 4 lanes but 32 registers, 16 vectors). The block size does not
+/// change any result.
+const BLOCK: usize = if cfg!(target_arch = "aarch64") {
+    64
+} else {
+    32
+};
 /// [`BLOCK`] for the AVX2 copy.
 #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
 const BLOCK_AVX2: usize = 64;

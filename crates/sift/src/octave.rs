@@ -713,8 +713,12 @@ dispatch! {
         kp: &RawKeypoint,
         xper: f64,
         settings: DescribeSettings,
-    ) -> Vec<LevelFeature> => describe_body::<false>, avx2: describe_body::<true>;
+    ) -> Vec<LevelFeature> => describe_body::<PLAIN_NATIVE_FLOOR>, avx2: describe_body::<true>;
 }
+
+/// Whether the plain copy floors with `f32::floor` / `f64::floor`: on aarch64 that is one
+/// instruction (`frintm`, baseline there); elsewhere the baseline has none (a library call).
+const PLAIN_NATIVE_FLOOR: bool = cfg!(target_arch = "aarch64");
 
 /// `NATIVE_FLOOR`: floors by the CPU's rounding instruction (AVX2 copy), see
 /// `descriptor::floor32`; the same results.
