@@ -9,7 +9,7 @@ Builds nothing: first run
 `warmup` + `runs` inferences of one variant there, then the matching onnxruntime configuration
 here (1 intra-op thread unless the variant is multithreaded), alternating. Reported: per variant
 the median over rounds of the per-round median wall time, the same for the on-CPU time of the
-calling thread (/proc/thread-self/schedstat in Rust, time.thread_time() here), and tract / ORT.
+calling thread (CLOCK_THREAD_CPUTIME_ID in Rust, time.thread_time() here), and tract / ORT.
 """
 import argparse
 import json
@@ -44,6 +44,7 @@ VARIANTS = {
     "mt2_batch4": (MODEL, 2, FOUR, False),
     "int8_1": (INT8, 1, ONE, False),
     "nnef1": (MODEL, 1, ONE, False),
+    "nhwc1": (MODEL, 1, ONE, False),
     "f16_1": (MODEL, 1, ONE, False),
 }
 

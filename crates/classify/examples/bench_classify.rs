@@ -7,12 +7,15 @@
 //!   onnxruntime rounds in its own process.
 //! * `bench_classify memory <variant>` prints the resident memory before/after loading one
 //!   variant and after its first run (run one process per variant).
+//! * `bench_classify profile <variant> [runs]` prints the on-CPU time per op type of a raw
+//!   variant (`fixed1raw`, `nhwc1`, ...), summed over `runs` runs.
 //!
 //! Variants: `fixed1` (shipped config: input fact fixed to batch 1, one thread; includes input
 //! normalisation and softmax), `fixed1raw` (the same plan driven directly), `symbolic1`
 //! (batch left symbolic at optimisation), `fixed1x4` (4 crops as 4 runs of the batch-1 plan),
 //! `batch4` (4 crops in one batch-4 plan), `mt2_1` / `mt2_batch4` (2 matmul threads),
-//! `int8_1` (the shared QDQ int8 file), `nnef1` (ONNX -> NNEF -> reloaded), `f16_1` (f32_to_f16).
+//! `int8_1` (the shared QDQ int8 file), `nnef1` (ONNX -> NNEF -> reloaded), `nhwc1` (tract's `conv_nhwc` transform before
+//! optimisation), `f16_1` (f32_to_f16).
 
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
@@ -30,12 +33,20 @@ fn fixture(name: &str) -> image::RgbImage {
     mapdelta_classify::load_rgb_image(&path).unwrap_or_else(|e| panic!("{e}"))
 }
 
-/// On-CPU time of the calling thread in ns (first field of /proc/thread-self/schedstat).
+/// On-CPU time of the calling thread in ns (`CLOCK_THREAD_CPUTIME_ID`; the first field of
+/// `/proc/thread-self/schedstat` advances in 4 ms ticks on this machine's kernel).
+#[allow(unsafe_code)]
 fn thread_cpu_ns() -> u64 {
-    std::fs::read_to_string("/proc/thread-self/schedstat")
-        .ok()
-        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
-        .unwrap_or(0)
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_THREAD_CPUTIME_ID is supported on Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return 0;
+    }
+    (ts.tv_sec as u64) * 1_000_000_000 + ts.tv_nsec as u64
 }
 
 fn rss_kib() -> (u64, u64) {
@@ -119,6 +130,23 @@ fn op_counts(model: &TypedModel) -> serde_json::Value {
     serde_json::json!(counts)
 }
 
+/// The model with its input fixed to one 224x224 image, decluttered, then rewritten by tract's
+/// model transform `name` (not yet optimised).
+fn transformed(model_path: &Path, name: &str) -> TypedModel {
+    let mut typed = tract_onnx::onnx()
+        .model_for_path(model_path)
+        .and_then(|m| m.with_input_fact(0, f32::fact([1, 3, 224, 224]).into()))
+        .and_then(|m| m.into_typed())
+        .and_then(|m| m.into_decluttered())
+        .expect("declutter");
+    tract_onnx::tract_core::transform::get_transform(name)
+        .expect("transform lookup")
+        .unwrap_or_else(|| panic!("tract has no transform {name}"))
+        .transform(&mut typed)
+        .unwrap_or_else(|e| panic!("{name}: {e}"));
+    typed
+}
+
 fn raw_variant(name: &str) -> (Variant, f64, serde_json::Value) {
     let model_path = workspace().join("models/mobilenet_v2_imagenet1k_v1.onnx");
     let one = vec![fixture("chelsea_ref224.png")];
@@ -163,18 +191,17 @@ fn raw_variant(name: &str) -> (Variant, f64, serde_json::Value) {
             );
             (typed, nchw(&one))
         }
+        "nhwc1" => {
+            // Every Conv rewritten channel-last (depthwise convs become `DepthWise` on NHWC).
+            let typed = transformed(&model_path, "conv_nhwc")
+                .into_optimized()
+                .expect("optimise nhwc");
+            (typed, nchw(&one))
+        }
         "f16_1" => {
-            let mut typed = tract_onnx::onnx()
-                .model_for_path(&model_path)
-                .and_then(|m| m.with_input_fact(0, f32::fact([1, 3, 224, 224]).into()))
-                .and_then(|m| m.into_typed())
-                .and_then(|m| m.into_decluttered())
-                .expect("declutter");
-            let transform = tract_onnx::tract_core::transform::get_transform("f32_to_f16")
-                .expect("transform lookup")
-                .expect("f32_to_f16 exists");
-            transform.transform(&mut typed).expect("f16 transform");
-            let typed = typed.into_optimized().expect("optimise f16");
+            let typed = transformed(&model_path, "f32_to_f16")
+                .into_optimized()
+                .expect("optimise f16");
             let input = nchw(&one).cast_to::<f16>().expect("cast").into_owned();
             (typed, input)
         }
@@ -239,6 +266,7 @@ const VARIANTS: &[&str] = &[
     "mt2_batch4",
     "int8_1",
     "nnef1",
+    "nhwc1",
     "f16_1",
 ];
 
@@ -333,11 +361,69 @@ fn memory(name: &str) {
     );
 }
 
+/// Per op type: wall time summed over `runs` runs of a raw variant (after 5 warm-up runs),
+/// printed as one JSON line of milliseconds per run and shares of the whole run (read it on an
+/// idle machine; reading the thread's CPU clock per node would cost more than small nodes).
+fn profile(name: &str, runs: usize) {
+    let (variant, _, _) = load_variant(name);
+    let Variant::Raw { mut state, input } = variant else {
+        eprintln!("profile needs a raw variant (fixed1raw, nhwc1, nnef1, ...)");
+        return;
+    };
+    for _ in 0..5 {
+        std::hint::black_box(
+            state
+                .run(tvec!(input.clone().into_tvalue()))
+                .expect("warm-up"),
+        );
+    }
+    let mut per_op = std::collections::BTreeMap::<String, u64>::new();
+    let total_start = Instant::now();
+    for _ in 0..runs {
+        let out = state
+            .run_plan_with_eval(
+                tvec!(input.clone().into_tvalue()),
+                |ctx, op_state, node, inputs| {
+                    let start = Instant::now();
+                    let result = tract_onnx::tract_core::plan::eval(ctx, op_state, node, inputs);
+                    *per_op.entry(node.op.name().to_string()).or_default() +=
+                        start.elapsed().as_nanos() as u64;
+                    result
+                },
+            )
+            .expect("profiled run");
+        std::hint::black_box(out);
+    }
+    let total = total_start.elapsed().as_nanos() as f64;
+    let table: serde_json::Map<String, serde_json::Value> = per_op
+        .iter()
+        .map(|(op, ns)| {
+            let ms = *ns as f64 / runs as f64 / 1e6;
+            (
+                op.clone(),
+                serde_json::json!({"ms": (ms * 1000.0).round() / 1000.0,
+                    "share": (*ns as f64 / total * 1000.0).round() / 1000.0}),
+            )
+        })
+        .collect();
+    println!(
+        "{}",
+        serde_json::json!({"variant": name, "runs": runs,
+            "ms_per_run": total / runs as f64 / 1e6, "ops": table})
+    );
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     match args.first().map(String::as_str) {
         Some("serve") => serve(&args[1..]),
         Some("memory") => memory(args.get(1).map(String::as_str).unwrap_or("fixed1")),
-        _ => eprintln!("usage: bench_classify serve [VARIANT...] | memory VARIANT"),
+        Some("profile") => profile(
+            args.get(1).map(String::as_str).unwrap_or("fixed1raw"),
+            args.get(2).and_then(|r| r.parse().ok()).unwrap_or(50),
+        ),
+        _ => eprintln!(
+            "usage: bench_classify serve [VARIANT...] | memory VARIANT | profile VARIANT [RUNS]"
+        ),
     }
 }

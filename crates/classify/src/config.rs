@@ -114,6 +114,14 @@ pub struct ClassifierConfig {
     pub batch_sizes: Vec<usize>,
     /// tract worker threads for matrix products (1 = run on the calling thread only).
     pub threads: usize,
+    /// Rewrite every float convolution to run channel-last (tract's `conv_nhwc` model
+    /// transform, applied to the decluttered graph before optimisation). The model file and
+    /// its input layout are unchanged; only tract's internal layout differs. Depthwise
+    /// convolutions are the ones that gain (see `docs/benchmarks.md`, "Classification").
+    /// [`ClassifierConfig::mobilenet_v2`] turns it on; a TOML file without the key gets the
+    /// plain NCHW plan (`false`). Measured on x86-64 only.
+    #[serde(default)]
+    pub channels_last_convs: bool,
 }
 
 impl ClassifierConfig {
@@ -137,6 +145,7 @@ impl ClassifierConfig {
             crop_min_side_px: 64.0,
             batch_sizes: vec![1],
             threads: 1,
+            channels_last_convs: true,
         }
     }
 

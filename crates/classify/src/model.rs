@@ -228,6 +228,25 @@ fn executor_for(threads: usize) -> Result<tract_linalg::multithread::Executor, C
     Ok(Executor::MultiThread(std::sync::Arc::new(pool)))
 }
 
+/// Fixes the input fact to `dims`, optionally rewrites the convolutions channel-last
+/// (`conv_nhwc`) on the decluttered graph, and optimises.
+fn optimise(
+    model: InferenceModel,
+    input_index: usize,
+    dims: &[usize],
+    channels_last_convs: bool,
+) -> TractResult<TypedModel> {
+    let model = model.with_input_fact(input_index, f32::fact(dims).into())?;
+    if !channels_last_convs {
+        return model.into_optimized();
+    }
+    let mut typed = model.into_typed()?.into_decluttered()?;
+    let transform = tract_onnx::tract_core::transform::get_transform("conv_nhwc")?
+        .ok_or_else(|| TractError::msg("this tract build has no conv_nhwc transform"))?;
+    transform.transform(&mut typed)?;
+    typed.into_optimized()
+}
+
 impl Classifier {
     /// Reads the model file, checks its sha256 (when configured), the labels, the input's
     /// name/type/shape and the output's shape, then builds one optimised plan per configured batch
@@ -278,11 +297,13 @@ impl Classifier {
                 message: tract_message(&e),
             };
             let dims = expected_input_dims(&config, batch);
-            let typed = model
-                .clone()
-                .with_input_fact(input_index, f32::fact(dims).into())
-                .and_then(|m| m.into_optimized())
-                .map_err(optimise_err)?;
+            let typed = optimise(
+                model.clone(),
+                input_index,
+                &dims,
+                config.channels_last_convs,
+            )
+            .map_err(optimise_err)?;
             let out = typed.output_fact(0).map_err(optimise_err)?;
             let classes = match out.shape.as_concrete() {
                 Some([b, c]) if *b == batch && out.datum_type == f32::datum_type() => *c,

@@ -63,8 +63,23 @@ fn ref_top5(rec: &Value) -> Vec<usize> {
 
 #[test]
 fn same_input_as_onnxruntime_gives_same_top5_and_logits() {
+    // The default plan runs its convolutions channel-last; the plain NCHW plan must agree too.
+    assert!(default_config().channels_last_convs);
+    check_against_onnxruntime(default_config());
+    check_against_onnxruntime(ClassifierConfig {
+        channels_last_convs: false,
+        ..default_config()
+    });
+}
+
+fn check_against_onnxruntime(config: ClassifierConfig) {
     let reference = reference();
-    let mut classifier = Classifier::load(default_config()).expect("load default model");
+    let layout = if config.channels_last_convs {
+        "channels-last"
+    } else {
+        "nchw"
+    };
+    let mut classifier = Classifier::load(config).expect("load default model");
     assert_eq!(
         reference["model_sha256"],
         classifier.load_report().model_sha256.as_str()
@@ -84,7 +99,7 @@ fn same_input_as_onnxruntime_gives_same_top5_and_logits() {
             .map(|(a, b)| (a - b).abs())
             .fold(0f32, f32::max);
         eprintln!(
-            "{}: max |logit tract - onnxruntime| = {max_diff:e}",
+            "{} ({layout}): max |logit tract - onnxruntime| = {max_diff:e}",
             rec["name"]
         );
         assert!(
