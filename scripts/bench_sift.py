@@ -2,9 +2,11 @@
 """Side-by-side SIFT benchmark: mapdelta-sift (examples/bench_sift) vs OpenCV's SIFT, on the
 same grey images, 1 and 2 threads, 1280x720 and 3840x2160.
 
-usage: scripts/bench_sift.py [--reps N] [--bin PATH]
+usage: scripts/bench_sift.py [--reps N] [--bin PATH] [--rust-peer]
   --bin defaults to $CARGO_TARGET_DIR/release/examples/bench_sift (build it with
   `cargo build --release -p mapdelta-sift --example bench_sift`).
+  --rust-peer also builds and times the `sift-features` crate (scripts/peers/sift_features_peer,
+  target dir $PEER_TARGET_DIR, default /var/cache/mapdelta/target-peer), single thread.
 
 Settings are made comparable: OpenCV contrastThreshold 0.02 (its |DoG| test becomes
 0.02/3 on [0,1] pixel values, COLMAP's peak_threshold), edgeThreshold 10, 3 layers, sigma 1.6,
@@ -72,11 +74,33 @@ def main() -> None:
         print(f"| {size} | {threads} | {o['median_s']:.3f} | {o['cpu_s']:.2f} | {o['features']} | {o['peak_rss_mib']:.0f} | "
               f"{t['median_s']:.3f} | {t['cpu_s']:.2f} | {t['features']} | {t['peak_rss_mib']:.0f} | "
               f"{o['median_s'] / t['median_s']:.2f} | {o['cpu_s'] / t['cpu_s']:.2f} |")
+    if "--rust-peer" in args:
+        rust_peer(images, reps, rows)
     for size in images:
         one = [r for r in rows if r[0] == size and r[1] == 1][0]
         two = [r for r in rows if r[0] == size and r[1] == 2][0]
         print(f"{size}: 2-thread speed-up mapdelta-sift {one[2]['median_s'] / two[2]['median_s']:.2f}x, "
               f"OpenCV {one[3]['median_s'] / two[3]['median_s']:.2f}x")
+
+
+def rust_peer(images, reps, rows) -> None:
+    """--rust-peer: the `sift-features` crate (scripts/peers/sift_features_peer, its own cargo
+    workspace, built here in release) on the same images, one thread (it has no thread option),
+    next to our and OpenCV's single-thread rows of this run."""
+    manifest = pathlib.Path(__file__).resolve().parent / "peers" / "sift_features_peer" / "Cargo.toml"
+    peer_target = os.environ.get("PEER_TARGET_DIR", "/var/cache/mapdelta/target-peer")
+    subprocess.check_call(["cargo", "build", "--release", "--locked", "--manifest-path", str(manifest)],
+                          env={**os.environ, "CARGO_TARGET_DIR": peer_target})
+    peer = f"{peer_target}/release/sift-features-peer"
+    print("\n| image | mapdelta-sift CPU s | features | sift-features wall s | CPU s | features | peak RSS MiB | "
+          "ours / sift-features (CPU) | OpenCV CPU s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for size, path in images.items():
+        p = json.loads(subprocess.check_output([peer, str(path), str(reps)], text=True).strip().splitlines()[-1])
+        o, t = [(r[2], r[3]) for r in rows if r[0] == size and r[1] == 1][0]
+        print(f"| {size} | {o['cpu_s']:.2f} | {o['features']} | {p['median_s']:.3f} | {p['cpu_s']:.2f} | "
+              f"{p['features']} | {p['peak_rss_mib']:.0f} | {o['cpu_s'] / p['cpu_s']:.2f} | {t['cpu_s']:.2f} |",
+              flush=True)
 
 
 if __name__ == "__main__":
