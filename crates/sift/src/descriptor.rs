@@ -92,16 +92,6 @@ fn floor64<const NATIVE: bool>(x: f64) -> f64 {
     }
 }
 
-/// [`expn_split`] with the floor of [`floor64`] (the same result).
-#[inline(always)]
-fn expn_split_with<const NATIVE: bool>(x: f64) -> (u64, f64, bool) {
-    if NATIVE {
-        crate::fastmath::expn_split_native_floor(x)
-    } else {
-        expn_split(x)
-    }
-}
-
 /// `floor` of `x` as an integer-valued double, exact for `|x| < 2^51` (as [`floor_f32`], with
 /// `1.5 * 2^52`); NaN stays NaN.
 #[inline]
@@ -275,7 +265,7 @@ pub(crate) fn orientations<const NATIVE_FLOOR: bool>(
                 let fbin = NBINS as f64 * cg[2 * i + 1] as f64 / (2.0 * PI);
                 let bin = floor64::<NATIVE_FLOOR>(fbin - 0.5);
                 r2s[i] = r2;
-                (ei[i], er[i], eok[i]) = expn_split_with::<NATIVE_FLOOR>(r2 / den);
+                (ei[i], er[i], eok[i]) = expn_split::<NATIVE_FLOOR>(r2 / den);
                 bins[i] = bin;
                 rbins[i] = fbin - bin - 0.5;
             }
@@ -561,7 +551,7 @@ pub(crate) fn raw_descriptor<const NATIVE_FLOOR: bool>(
                 };
                 t0s[i] = small_index(bint.clamp(0.0, 8.0));
                 let (xi_, xr, xok) =
-                    expn_split_with::<NATIVE_FLOOR>((nx * nx + ny * ny) as f64 * inv_win_den);
+                    expn_split::<NATIVE_FLOOR>((nx * nx + ny * ny) as f64 * inv_win_den);
                 ei[i] = xi_;
                 er[i] = xr;
                 eok[i] = xok;

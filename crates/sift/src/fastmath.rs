@@ -39,32 +39,27 @@ pub(crate) fn fast_expn(table: &[f64; EXPN_SZ + 1], x: f64) -> f64 {
 /// The table-free part of VLFeat's `fast_expn` (`exp(-x)` for `x >= 0` by linear
 /// interpolation in a 257-entry table), branch-free so that loops over it vectorise:
 /// `(i, r, in_range)` with `fast_expn(t, x) == expn_lookup(t, i, r, in_range)` bit for bit.
-#[inline]
-pub(crate) fn expn_split(x: f64) -> (u64, f64, bool) {
+/// `NATIVE_FLOOR` floors with `f64::floor` (one instruction where SSE4.1 or aarch64's
+/// `frintm` is available, a library call otherwise) instead of the `2^52` trick: the same
+/// result.
+#[inline(always)]
+pub(crate) fn expn_split<const NATIVE_FLOOR: bool>(x: f64) -> (u64, f64, bool) {
     const TWO_52: f64 = 4_503_599_627_370_496.0;
     let in_range = !(x.is_nan() || x > EXPN_MAX);
     // NaN -> 0 (`f64::max` returns the other operand); then xs in [0, 256] when in range
     let xs = x.max(0.0) * (EXPN_SZ as f64 / EXPN_MAX);
     let xs = xs.min(EXPN_SZ as f64);
-    // xs >= 0: floor by adding 2^52 (exact for xs < 2^52), integer from the mantissa bits
-    let t = xs + TWO_52;
-    let t = if t - TWO_52 > xs { t - 1.0 } else { t };
-    let i = t.to_bits() - TWO_52.to_bits();
-    let r = xs - (t - TWO_52);
-    (i, r, in_range)
-}
-
-/// [`expn_split`] with `f64::floor` (one instruction where SSE4.1 is enabled, a library call
-/// otherwise): the same result.
-#[inline(always)]
-pub(crate) fn expn_split_native_floor(x: f64) -> (u64, f64, bool) {
-    const TWO_52: f64 = 4_503_599_627_370_496.0;
-    let in_range = !(x.is_nan() || x > EXPN_MAX);
-    let xs = x.max(0.0) * (EXPN_SZ as f64 / EXPN_MAX);
-    let xs = xs.min(EXPN_SZ as f64);
-    // xs in [0, 256]: the floor is exact and so is adding 2^52 to it
-    let f = xs.floor();
-    let i = (f + TWO_52).to_bits() - TWO_52.to_bits();
+    // xs in [0, 256]: the floor `f` is exact, and so is `f + 2^52`, whose mantissa bits are
+    // the integer
+    let (i, f) = if NATIVE_FLOOR {
+        let f = xs.floor();
+        ((f + TWO_52).to_bits() - TWO_52.to_bits(), f)
+    } else {
+        // floor by adding 2^52 (exact for xs < 2^52)
+        let t = xs + TWO_52;
+        let t = if t - TWO_52 > xs { t - 1.0 } else { t };
+        (t.to_bits() - TWO_52.to_bits(), t - TWO_52)
+    };
     (i, xs - f, in_range)
 }
 
@@ -187,11 +182,11 @@ mod tests {
             f64::MIN_POSITIVE,
         ]);
         for x in xs {
-            let (i, r, ok) = expn_split(x);
+            let (i, r, ok) = expn_split::<false>(x);
             let a = fast_expn(t, x);
             let b = expn_lookup(t, i, r, ok);
             assert_eq!(a.to_bits(), b.to_bits(), "x={x}");
-            let (i2, r2, ok2) = expn_split_native_floor(x);
+            let (i2, r2, ok2) = expn_split::<true>(x);
             assert_eq!((i2, r2.to_bits(), ok2), (i, r.to_bits(), ok), "x={x}");
         }
     }
