@@ -314,6 +314,48 @@ fn grid_dims(
     (cell, cols, rows)
 }
 
+/// What the point grid's geometry needs from the projected points with a radius (NaN radii
+/// left out): their pixel bounds, the largest ratio-circle radius `max(r, ratio_radius_px)`
+/// (at least 0), and the sum and count of those radii.
+struct PointExtent {
+    /// `[x_min, y_min, x_max, y_max]`, pixels (empty, i.e. min > max, without points).
+    bounds: [f32; 4],
+    max_radius: f32,
+    sum_ratio_radius_px: f64,
+    count: usize,
+}
+
+impl PointExtent {
+    fn of(projected: &[ProjectedPoint], radii: &[f32], ratio_radius_px: f32) -> PointExtent {
+        let mut ext = PointExtent {
+            bounds: [
+                f32::INFINITY,
+                f32::INFINITY,
+                f32::NEG_INFINITY,
+                f32::NEG_INFINITY,
+            ],
+            max_radius: 0.0,
+            sum_ratio_radius_px: 0.0,
+            count: 0,
+        };
+        for (p, &r) in projected.iter().zip(radii) {
+            if r.is_nan() {
+                continue;
+            }
+            let [x_min, y_min, x_max, y_max] = &mut ext.bounds;
+            *x_min = x_min.min(p.pixel_px[0]);
+            *y_min = y_min.min(p.pixel_px[1]);
+            *x_max = x_max.max(p.pixel_px[0]);
+            *y_max = y_max.max(p.pixel_px[1]);
+            let rw = r.max(ratio_radius_px);
+            ext.max_radius = ext.max_radius.max(rw);
+            ext.sum_ratio_radius_px += f64::from(rw);
+            ext.count += 1;
+        }
+        ext
+    }
+}
+
 impl Grid {
     /// A grid over `[x_min, y_min, x_max, y_max]` (empty if the bounds are empty) with every
     /// cell's largest radius unset (`-1`): the geometry [`Grid::shape`] gives for points with
@@ -365,22 +407,8 @@ impl Grid {
         cell_size_px: f32,
         ratio_radius_px: f32,
     ) -> Grid {
-        let mut x_min = f32::INFINITY;
-        let mut y_min = f32::INFINITY;
-        let mut x_max = f32::NEG_INFINITY;
-        let mut y_max = f32::NEG_INFINITY;
-        let mut max_radius: f32 = 0.0;
-        for (p, &r) in projected.iter().zip(radii) {
-            if r.is_nan() {
-                continue;
-            }
-            x_min = x_min.min(p.pixel_px[0]);
-            y_min = y_min.min(p.pixel_px[1]);
-            x_max = x_max.max(p.pixel_px[0]);
-            y_max = y_max.max(p.pixel_px[1]);
-            max_radius = max_radius.max(r.max(ratio_radius_px));
-        }
-        let mut grid = Grid::with_bounds([x_min, y_min, x_max, y_max], max_radius, cell_size_px);
+        let ext = PointExtent::of(projected, radii, ratio_radius_px);
+        let mut grid = Grid::with_bounds(ext.bounds, ext.max_radius, cell_size_px);
         if grid.cols == 0 {
             return grid;
         }
@@ -963,35 +991,18 @@ impl Matcher {
         cfg: &MatchConfig,
     ) -> Result<MatchResult, DetectError> {
         validate_inputs(projected, map_descriptors, features, cfg, &mut self.seen)?;
-        // One pass over the points: radii, the point grid's bounds and largest radius (as in
-        // `Grid::shape`), the count and the mean ratio radius.
         self.radii.clear();
-        let mut x_min = f32::INFINITY;
-        let mut y_min = f32::INFINITY;
-        let mut x_max = f32::NEG_INFINITY;
-        let mut y_max = f32::NEG_INFINITY;
-        let mut max_radius: f32 = 0.0;
-        let (mut sum_rw, mut n_rw) = (0.0f64, 0usize);
-        for p in projected {
-            let r = effective_radius(p, cfg.max_radius_px);
-            self.radii.push(r);
-            if r.is_nan() {
-                continue;
-            }
-            x_min = x_min.min(p.pixel_px[0]);
-            y_min = y_min.min(p.pixel_px[1]);
-            x_max = x_max.max(p.pixel_px[0]);
-            y_max = y_max.max(p.pixel_px[1]);
-            let rw = r.max(cfg.ratio_radius_px);
-            max_radius = max_radius.max(rw);
-            sum_rw += f64::from(rw);
-            n_rw += 1;
-        }
-        // The point grid's geometry; its per-cell radii are filled by `scan_points`.
-        let mut grid =
-            Grid::with_bounds([x_min, y_min, x_max, y_max], max_radius, cfg.cell_size_px);
+        self.radii.extend(
+            projected
+                .iter()
+                .map(|p| effective_radius(p, cfg.max_radius_px)),
+        );
+        let ext = PointExtent::of(projected, &self.radii, cfg.ratio_radius_px);
+        // The point grid's geometry (as `Grid::shape`); its per-cell radii are filled by
+        // `scan_points`.
+        let mut grid = Grid::with_bounds(ext.bounds, ext.max_radius, cfg.cell_size_px);
         let mut stats = MatchStats {
-            points_bucketed: n_rw as u32,
+            points_bucketed: ext.count as u32,
             grid_cells: (grid.cols * grid.rows) as u32,
             ..MatchStats::default()
         };
@@ -1001,7 +1012,7 @@ impl Matcher {
         if grid.cols > 0 {
             // Feature cells a little larger than the points' typical ratio-circle radius: a
             // point then finds every feature in reach among the 3x3 cells around its own.
-            let mean_rw = (sum_rw / n_rw.max(1) as f64) as f32;
+            let mean_rw = (ext.sum_ratio_radius_px / ext.count.max(1) as f64) as f32;
             let cell = (FEATURE_CELL_PER_RADIUS * mean_rw).max(MIN_FEATURE_CELL_PX);
             self.bucket_features(&grid, features, cell);
             self.scan_points(&mut grid, projected, map_descriptors, cfg);
