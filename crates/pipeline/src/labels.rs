@@ -86,13 +86,8 @@ impl LabellerSetup {
                 reason: format!("{} must be finite and > 0", section.track_radius_m),
             });
         }
-        let resolve = |p: &PathBuf| {
-            if p.is_relative() {
-                config_dir.join(p)
-            } else {
-                p.clone()
-            }
-        };
+        // `join` keeps an absolute path as it is.
+        let resolve = |p: &PathBuf| config_dir.join(p);
         let config = match &section.classifier {
             Some(p) => ClassifierConfig::from_toml_file(&resolve(p))?,
             None => ClassifierConfig::mobilenet_v2(&ClassifierConfig::workspace_models_dir()),
@@ -150,14 +145,14 @@ const MAX_TRACKS: usize = 256;
 
 impl Labeller {
     /// Classifies every region of one frame (`rgb`, the decoded frame) and fills `label`,
-    /// `label_confidence`, `track_id` and `map_update`. A classifier failure leaves the labels
-    /// empty and is logged (the detection itself is kept).
+    /// `label_confidence`, `track_id` and `map_update`. A region whose crop is refused stays
+    /// unlabelled and a classifier failure leaves all labels empty; both are logged and the
+    /// detections themselves are kept.
     pub fn label(&mut self, rgb: &RgbImage, regions: &mut [RegionOut]) {
-        if regions.is_empty() {
-            return;
-        }
+        // The crops, and for each the index of its region.
         let mut crops = Vec::with_capacity(regions.len());
-        for r in regions.iter() {
+        let mut crop_region = Vec::with_capacity(regions.len());
+        for (i, r) in regions.iter().enumerate() {
             let b = r.bbox_px;
             let region = PixelBox {
                 x_min_px: f64::from(b[0]),
@@ -166,12 +161,17 @@ impl Labeller {
                 y_max_px: f64::from(b[3]),
             };
             match self.classifier.prepare_region(rgb, region) {
-                Ok(c) => crops.push(c),
+                Ok(c) => {
+                    crops.push(c);
+                    crop_region.push(i);
+                }
                 Err(e) => {
                     tracing::warn!(error = %e, bbox = ?b, "region crop refused; not classified");
-                    return;
                 }
             }
+        }
+        if crops.is_empty() {
+            return;
         }
         let classes = match self.classifier.classify(&crops) {
             Ok(c) => c,
@@ -181,7 +181,10 @@ impl Labeller {
             }
         };
         let policy = self.policy.clone();
-        for (r, c) in regions.iter_mut().zip(&classes) {
+        for (&i, c) in crop_region.iter().zip(&classes) {
+            let Some(r) = regions.get_mut(i) else {
+                continue;
+            };
             if let Some(&top) = c.top_k_indices(1).first() {
                 r.label = self.classifier.labels().get(top).cloned();
                 r.label_confidence = c.probabilities.get(top).copied();
@@ -192,8 +195,7 @@ impl Labeller {
             let track = self.track_for(r.position_enu_m);
             track.evidence.observe(c, r.features, extent);
             r.track_id = Some(track.id);
-            let decision = policy.decide(&track.evidence.evidence());
-            r.map_update = Some(decision);
+            r.map_update = Some(policy.decide(&track.evidence.evidence()));
         }
     }
 
@@ -233,5 +235,39 @@ impl Labeller {
             }
         };
         &mut self.tracks[index]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A region whose crop is refused (outside the frame) stays unlabelled; the frame's other
+    /// regions are still classified, tracked and decided on.
+    #[test]
+    fn a_refused_crop_leaves_the_other_regions_labelled() {
+        let setup = LabellerSetup::load(&ClassifySection::default(), Path::new("."))
+            .expect("default model and policy")
+            .expect("enabled by default");
+        let mut labeller = setup.labeller().expect("labeller");
+        let rgb = RgbImage::from_fn(320, 240, |x, y| {
+            image::Rgb([(x % 256) as u8, (y % 256) as u8, ((x * y) % 256) as u8])
+        });
+        let mut regions = vec![
+            RegionOut::new([400.0, 10.0, 450.0, 60.0], 12, 0.9, 1.0),
+            RegionOut {
+                position_enu_m: Some([1.0, 2.0, 0.5]),
+                ..RegionOut::new([40.0, 30.0, 120.0, 110.0], 30, 0.8, 2.0)
+            },
+        ];
+        labeller.label(&rgb, &mut regions);
+        let (bad, good) = (&regions[0], &regions[1]);
+        assert!(bad.label.is_none() && bad.track_id.is_none() && bad.map_update.is_none());
+        assert!(
+            good.label.as_deref().is_some_and(|l| !l.is_empty()),
+            "{good:?}"
+        );
+        assert!(good.label_confidence.is_some_and(|c| c > 0.0 && c <= 1.0));
+        assert!(good.track_id.is_some() && good.map_update.is_some());
     }
 }
