@@ -7,15 +7,16 @@
 //!   onnxruntime rounds in its own process.
 //! * `bench_classify memory <variant>` prints the resident memory before/after loading one
 //!   variant and after its first run (run one process per variant).
-//! * `bench_classify profile <variant> [runs]` prints the on-CPU time per op type of a raw
+//! * `bench_classify profile <variant> [runs]` prints the wall time per op type of a raw
 //!   variant (`fixed1raw`, `nhwc1`, ...), summed over `runs` runs.
 //!
-//! Variants: `fixed1` (shipped config: input fact fixed to batch 1, one thread; includes input
-//! normalisation and softmax), `fixed1raw` (the same plan driven directly), `symbolic1`
-//! (batch left symbolic at optimisation), `fixed1x4` (4 crops as 4 runs of the batch-1 plan),
-//! `batch4` (4 crops in one batch-4 plan), `mt2_1` / `mt2_batch4` (2 matmul threads),
-//! `int8_1` (the shared QDQ int8 file), `nnef1` (ONNX -> NNEF -> reloaded), `nhwc1` (tract's `conv_nhwc` transform before
-//! optimisation), `f16_1` (f32_to_f16).
+//! Variants: `fixed1` (shipped config: input fact fixed to batch 1, convolutions channel-last,
+//! one thread; includes input normalisation and softmax), `fixed1raw` (the plain NCHW plan
+//! driven directly), `symbolic1` (batch left symbolic at optimisation), `fixed1x4` (4 crops as
+//! 4 runs of the batch-1 plan), `batch4` (4 crops in one batch-4 plan), `mt2_1` / `mt2_batch4`
+//! (2 matmul threads), `int8_1` (the shared QDQ int8 file), `nnef1` (ONNX -> NNEF -> reloaded),
+//! `nhwc1` (tract's `conv_nhwc` transform before optimisation, driven directly), `f16_1`
+//! (f32_to_f16).
 
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
