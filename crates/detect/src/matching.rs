@@ -16,7 +16,7 @@
 //!    the smallest distance wins (ties: the lower feature index); the others are unmatched
 //!    with reason [`UnmatchedReason::LostConflict`].
 
-use crate::distance::{best_two, distances_sq_into, prefetch_descriptor, Descriptor};
+use crate::distance::{best_two, distances_sq_into, prefetch_descriptor, BestTwo, Descriptor};
 use crate::error::DetectError;
 use crate::features::FrameFeatures;
 use crate::projection::ProjectedPoint;
@@ -177,6 +177,7 @@ pub struct MatchResult {
 /// among its points: a feature visits only the cells whose rectangle lies within that radius of
 /// it, and tests their points with the exact circle. Building is O(n) (one counting sort),
 /// whatever the radii.
+#[derive(Debug)]
 struct Grid {
     x0: f32,
     y0: f32,
@@ -256,20 +257,9 @@ fn cell_span(v: [f32; 4], cols: usize, rows: usize) -> Option<(usize, usize, usi
 /// Gather descriptors into grid order when each is expected in at least this many distances.
 const GATHER_MIN_USES: f64 = 4.0;
 
-/// Feature-grid cell size of [`Matcher`] in units of the points' mean ratio-circle radius
-/// (performance only): a little above one radius, so that most points find every feature in
-/// reach among the 3x3 cells around their own.
-const FEATURE_CELL_PER_RADIUS: f32 = 1.2;
-
-/// Smallest feature-grid cell of [`Matcher`], pixels (performance only).
-const MIN_FEATURE_CELL_PX: f32 = 4.0;
-
-/// [`Matcher`] prefetches the descriptor of the point this many places ahead in its visiting
+/// [`Matcher`] prefetches the descriptor of the feature this many places ahead in its visiting
 /// order (performance only).
-const PREFETCH_AHEAD: usize = 12;
-
-/// Width of [`Matcher`]'s batched circle tests (performance only).
-const NB_LANES: usize = 8;
+const FEATURE_PREFETCH_AHEAD: usize = 4;
 
 /// Upper bound on grid cells (the cell size grows if the points spread over a larger area).
 const MAX_GRID_CELLS: f32 = 1_048_576.0;
@@ -295,6 +285,35 @@ fn counting_sort(keys: &[(u32, usize)], n_keys: usize) -> Vec<u32> {
         }
     }
     out
+}
+
+/// [`counting_sort`] into reused buffers (`counts` is scratch space, `out` the result).
+fn counting_sort_into(
+    keys: &[(u32, usize)],
+    n_keys: usize,
+    counts: &mut Vec<u32>,
+    out: &mut Vec<u32>,
+) {
+    counts.clear();
+    counts.resize(n_keys + 1, 0);
+    for &(_, k) in keys {
+        if let Some(c) = counts.get_mut(k + 1) {
+            *c += 1;
+        }
+    }
+    for i in 1..counts.len() {
+        counts[i] += counts[i - 1];
+    }
+    out.clear();
+    out.resize(keys.len(), 0);
+    for &(item, k) in keys {
+        if let Some(slot) = counts.get_mut(k) {
+            if let Some(o) = out.get_mut(*slot as usize) {
+                *o = item;
+            }
+            *slot += 1;
+        }
+    }
 }
 
 /// Cell size and counts of a grid over `[x_min, x_max] x [y_min, y_max]` (non-empty bounds):
@@ -397,6 +416,145 @@ impl Grid {
         grid.rows = rows;
         grid.cell_max_radius = vec![-1.0; cols * rows];
         grid
+    }
+
+    /// An empty grid (no cells, no points), to be shaped by [`Grid::set_geometry`].
+    fn empty() -> Grid {
+        Grid {
+            x0: 0.0,
+            y0: 0.0,
+            x1: 0.0,
+            y1: 0.0,
+            cell: 1.0,
+            inv_cell: 1.0,
+            cols: 0,
+            rows: 0,
+            max_radius: 0.0,
+            starts: vec![0],
+            cell_max_radius: Vec::new(),
+            xs: Vec::new(),
+            ys: Vec::new(),
+            r2: Vec::new(),
+            r2w: Vec::new(),
+            pidx: Vec::new(),
+            desc: Vec::new(),
+            didx: Vec::new(),
+            gathered: false,
+        }
+    }
+
+    /// Gives the grid the geometry of [`Grid::with_bounds`], keeping its buffers' capacity;
+    /// the per-point arrays are emptied and every cell's largest radius is unset (`-1`).
+    fn set_geometry(&mut self, bounds: [f32; 4], max_radius: f32, cell_size_px: f32) {
+        let [x_min, y_min, x_max, y_max] = bounds;
+        self.max_radius = max_radius;
+        self.starts.clear();
+        self.starts.push(0);
+        self.cell_max_radius.clear();
+        self.xs.clear();
+        self.ys.clear();
+        self.r2.clear();
+        self.r2w.clear();
+        self.pidx.clear();
+        self.desc.clear();
+        self.didx.clear();
+        self.gathered = false;
+        if x_min > x_max || y_min > y_max {
+            *self = Grid {
+                starts: std::mem::take(&mut self.starts),
+                cell_max_radius: std::mem::take(&mut self.cell_max_radius),
+                xs: std::mem::take(&mut self.xs),
+                ys: std::mem::take(&mut self.ys),
+                r2: std::mem::take(&mut self.r2),
+                r2w: std::mem::take(&mut self.r2w),
+                pidx: std::mem::take(&mut self.pidx),
+                desc: std::mem::take(&mut self.desc),
+                didx: std::mem::take(&mut self.didx),
+                max_radius,
+                ..Grid::empty()
+            };
+            return;
+        }
+        let (cell, cols, rows) = grid_dims(x_min, y_min, x_max, y_max, cell_size_px);
+        self.x0 = x_min;
+        self.y0 = y_min;
+        self.x1 = x_max;
+        self.y1 = y_max;
+        self.cell = cell;
+        self.inv_cell = 1.0 / cell;
+        self.cols = cols;
+        self.rows = rows;
+        self.cell_max_radius.resize(cols * rows, -1.0);
+    }
+
+    /// [`Matcher`]'s bucketing of the points into a grid shaped by [`Grid::set_geometry`]: the
+    /// same per-cell largest radii and local order (row-major cells, projected order within a
+    /// cell) as [`Grid::build`], with `didx` the map indices (descriptors are not gathered).
+    /// `cells` and `next` are scratch space. Points with a NaN radius are left out.
+    fn fill_points(
+        &mut self,
+        projected: &[ProjectedPoint],
+        radii: &[f32],
+        ratio_radius_px: f32,
+        cells: &mut Vec<u32>,
+        next: &mut Vec<u32>,
+    ) {
+        if self.cols == 0 {
+            return;
+        }
+        let n_cells = self.cols * self.rows;
+        self.starts.clear();
+        self.starts.resize(n_cells + 1, 0);
+        cells.clear();
+        for (p, &r) in projected.iter().zip(radii) {
+            if r.is_nan() {
+                cells.push(u32::MAX);
+                continue;
+            }
+            let c = self.cell_of(p.pixel_px[0], p.pixel_px[1]);
+            cells.push(c as u32);
+            if let Some(k) = self.starts.get_mut(c + 1) {
+                *k += 1;
+            }
+            if let Some(m) = self.cell_max_radius.get_mut(c) {
+                *m = m.max(r.max(ratio_radius_px));
+            }
+        }
+        for i in 1..self.starts.len() {
+            self.starts[i] += self.starts[i - 1];
+        }
+        let n = self.starts.get(n_cells).copied().unwrap_or(0) as usize;
+        self.xs.resize(n, 0.0);
+        self.ys.resize(n, 0.0);
+        self.r2.resize(n, 0.0);
+        self.r2w.resize(n, 0.0);
+        self.pidx.resize(n, u32::MAX);
+        self.didx.resize(n, u32::MAX);
+        next.clear();
+        next.extend_from_slice(self.starts.get(..n_cells).unwrap_or(&[]));
+        for (pi, ((p, &r), &c)) in projected.iter().zip(radii).zip(cells.iter()).enumerate() {
+            let Some(slot) = next.get_mut(c as usize) else {
+                continue;
+            };
+            let s = *slot as usize;
+            *slot += 1;
+            let rw = r.max(ratio_radius_px);
+            if let (Some(x), Some(y), Some(rr), Some(rrw), Some(i), Some(d)) = (
+                self.xs.get_mut(s),
+                self.ys.get_mut(s),
+                self.r2.get_mut(s),
+                self.r2w.get_mut(s),
+                self.pidx.get_mut(s),
+                self.didx.get_mut(s),
+            ) {
+                *x = p.pixel_px[0];
+                *y = p.pixel_px[1];
+                *rr = r * r;
+                *rrw = rw * rw;
+                *i = pi as u32;
+                *d = p.map_index;
+            }
+        }
     }
 
     /// The grid's geometry only: bounds, cell size, the largest radius overall and per cell
@@ -876,102 +1034,56 @@ pub fn directed_match_reference(
     Ok(finish(projected, &candidate, stats, &mut Vec::new()))
 }
 
-/// Running best-two state of one feature in [`Matcher::run`]. Candidates are ranked by
-/// `(distance, key)` with `key = (cell << 32) | projected index`, the order in which the
-/// reference visits them, so ties resolve exactly as there.
-#[derive(Debug, Clone, Copy)]
-struct FeatureState {
-    /// Key of the best candidate (`u64::MAX`: none).
-    best_key: u64,
-    /// Key of the best candidate inside its own circle (`u64::MAX`: none).
-    inside_key: u64,
-    best_d: u32,
-    second_d: u32,
-    inside_d: u32,
-    candidates: u32,
+/// The candidates of one feature in [`Matcher`]'s pipeline: local indices in the point grid,
+/// map indices (descriptor rows) and own-circle flags, in the reference's visiting order.
+#[derive(Debug, Default)]
+struct Candidates {
+    /// Feature index (`u32::MAX`: nothing pending).
+    feature: u32,
+    local: Vec<u32>,
+    map_rows: Vec<u32>,
+    own: Vec<bool>,
 }
 
-impl FeatureState {
-    const EMPTY: FeatureState = FeatureState {
-        best_key: u64::MAX,
-        inside_key: u64::MAX,
-        best_d: u32::MAX,
-        second_d: u32::MAX,
-        inside_d: u32::MAX,
-        candidates: 0,
-    };
-
-    /// Folds in a candidate (the same updates as comparing `(d, key)` tuples with branches,
-    /// written as selects on `(d << 64) | key`, which orders like the tuple).
-    #[inline]
-    fn push(&mut self, key: u64, d: u32, own: bool) {
-        self.candidates += 1;
-        let cand = (u128::from(d) << 64) | u128::from(key);
-        let best = (u128::from(self.best_d) << 64) | u128::from(self.best_key);
-        let inside = (u128::from(self.inside_d) << 64) | u128::from(self.inside_key);
-        let lt = cand < best;
-        // Better than the best: the old best becomes second; else the second may improve.
-        self.second_d = if lt {
-            self.best_d
-        } else {
-            self.second_d.min(d)
-        };
-        let new_best = if lt { cand } else { best };
-        self.best_d = (new_best >> 64) as u32;
-        self.best_key = new_best as u64;
-        let new_inside = if own && cand < inside { cand } else { inside };
-        self.inside_d = (new_inside >> 64) as u32;
-        self.inside_key = new_inside as u64;
+impl Candidates {
+    fn clear(&mut self) {
+        self.feature = u32::MAX;
+        self.local.clear();
+        self.map_rows.clear();
+        self.own.clear();
     }
 }
 
 /// Directed-search matcher with reusable scratch space; gives exactly the result of
-/// [`directed_match_reference`], faster on large maps.
+/// [`directed_match_reference`], faster.
 ///
-/// It turns the loop around: instead of each feature fetching the descriptors of the map
-/// points around it, it walks the projected points in the order of a small grid of frame
-/// features (cells a little larger than the typical ratio radius; positions, descriptors and
-/// states gathered into that grid's order), so the features a point is compared with are read
-/// in one sweep and stay in cache, while each point's own descriptor is prefetched a few points
-/// ahead. A point tests the features of the 3x3 cells around its own in batches of
-/// [`NB_LANES`] without branches (or, if its reach is larger, the cells in reach). Each feature
-/// keeps a running best-two state ranked by `(distance, reference visiting order)`, so ties,
-/// ratio tests and the statistics come out exactly as in the reference. A (feature, point) pair
-/// is a candidate under precisely the reference's conditions (the same cell tests on the same
-/// point grid, then the exact circle).
+/// It runs the reference's algorithm (the same point grid, the same cell tests, the same
+/// visiting order, so the same candidates, ties and statistics) with three changes that only
+/// affect speed:
+/// * the circle tests of a run of cells are two branch-free loops over contiguous coordinates
+///   (squared pixel distances, which vectorise, then a compaction of the hits);
+/// * the descriptors are never copied: each feature's candidate descriptors (random rows of
+///   the map's table) are prefetched while the previous feature's distances are computed, a
+///   two-stage software pipeline that hides most of the memory latency;
+/// * every buffer, the point grid's included, is kept across calls (no allocation per frame
+///   once the matcher has seen a frame as large).
 #[derive(Debug, Default)]
 pub struct Matcher {
     seen: Vec<u64>,
     radii: Vec<f32>,
-    /// Feature grid: per cell, the range of slots (`f_starts[c]..f_starts[c + 1]`).
-    f_starts: Vec<u32>,
-    /// Per slot (features in feature-grid cell order): position, index, descriptor, the point
-    /// grid cells it looks at (`[cx0, cx1, cy0, cy1]`), running state.
-    f_x: Vec<f32>,
-    f_y: Vec<f32>,
-    f_index: Vec<u32>,
-    f_desc: Vec<Descriptor>,
-    f_range: Vec<[u32; 4]>,
-    f_state: Vec<FeatureState>,
-    keyed: Vec<(u32, u32)>,
-    /// Per entry of `keyed`: its point-grid cell range.
-    keyed_range: Vec<[u32; 4]>,
-    f_next: Vec<u32>,
-    fgeom: FeatureGeom,
-    hits: Vec<u32>,
-    /// Points: feature cell (`u32::MAX`: skipped), next free slot per cell, visiting order.
-    p_cell: Vec<u32>,
-    p_gcell: Vec<[u32; 2]>,
-    p_next: Vec<u32>,
-    visit: Vec<VisitPoint>,
-    hit_d2: Vec<f32>,
-    /// Features of the 3x3 feature cells around the current one (padded).
-    nb_x: Vec<f32>,
-    nb_y: Vec<f32>,
-    nb_slot: Vec<u32>,
-    cand_slot: Vec<u32>,
-    cand_own: Vec<bool>,
+    grid: Option<Grid>,
+    /// Per projected point: its point-grid cell (`u32::MAX`: skipped).
+    cells: Vec<u32>,
+    next_slot: Vec<u32>,
+    /// Features with a cell key, and their visiting order.
+    keyed: Vec<(u32, usize)>,
+    order: Vec<u32>,
+    counts: Vec<u32>,
+    /// The feature whose candidates are being gathered and the one whose distances are due.
+    gathering: Candidates,
+    pending: Candidates,
     dists: Vec<u32>,
+    d2: Vec<f32>,
     candidate: Vec<Verdict>,
     owner: Vec<(u32, u32)>,
 }
@@ -998,11 +1110,17 @@ impl Matcher {
                 .map(|p| effective_radius(p, cfg.max_radius_px)),
         );
         let ext = PointExtent::of(projected, &self.radii, cfg.ratio_radius_px);
-        // The point grid's geometry (as `Grid::shape`); its per-cell radii are filled by
-        // `scan_points`.
-        let mut grid = Grid::with_bounds(ext.bounds, ext.max_radius, cfg.cell_size_px);
+        let mut grid = self.grid.take().unwrap_or_else(Grid::empty);
+        grid.set_geometry(ext.bounds, ext.max_radius, cfg.cell_size_px);
+        grid.fill_points(
+            projected,
+            &self.radii,
+            cfg.ratio_radius_px,
+            &mut self.cells,
+            &mut self.next_slot,
+        );
         let mut stats = MatchStats {
-            points_bucketed: ext.count as u32,
+            points_bucketed: grid.xs.len() as u32,
             grid_cells: (grid.cols * grid.rows) as u32,
             ..MatchStats::default()
         };
@@ -1010,539 +1128,180 @@ impl Matcher {
         self.candidate
             .resize(features.len(), Err(UnmatchedReason::NoCandidate));
         if grid.cols > 0 {
-            // Feature cells a little larger than the points' typical ratio-circle radius: a
-            // point then finds every feature in reach among the 3x3 cells around its own.
-            let mean_rw = (ext.sum_ratio_radius_px / ext.count.max(1) as f64) as f32;
-            let cell = (FEATURE_CELL_PER_RADIUS * mean_rw).max(MIN_FEATURE_CELL_PX);
-            self.bucket_features(&grid, features, cell);
-            self.scan_points(&mut grid, projected, map_descriptors, cfg);
-            for (k, st) in self.f_state.iter().enumerate() {
-                if st.inside_key == u64::MAX {
-                    // No candidate inside its own circle: NoCandidate, no distance counted.
-                    continue;
-                }
-                stats.distances_computed += u64::from(st.candidates);
-                let (key, best_d, other_d) = if st.inside_key == st.best_key {
-                    (st.best_key, st.best_d, st.second_d)
-                } else {
-                    (st.inside_key, st.inside_d, st.best_d)
-                };
-                let pi = (key & 0xFFFF_FFFF) as u32;
-                let fi = self.f_index.get(k).copied().unwrap_or(u32::MAX);
-                if let Some(slot) = self.candidate.get_mut(fi as usize) {
-                    *slot = verdict(cfg, pi, best_d, other_d, st.candidates);
-                }
-            }
+            self.visit_features(&grid, map_descriptors, features, cfg, &mut stats);
         }
+        self.grid = Some(grid);
         Ok(finish(projected, &self.candidate, stats, &mut self.owner))
     }
 
-    /// Puts the features that can have a candidate (finite, with point-grid cells in reach)
-    /// into the feature grid: positions, indices, descriptors, cell ranges, fresh states.
-    /// The feature grid's geometry goes to `self.fgeom`.
-    fn bucket_features(&mut self, grid: &Grid, features: &FrameFeatures, cell_size_px: f32) {
-        self.keyed.clear();
-        let mut x_min = f32::INFINITY;
-        let mut y_min = f32::INFINITY;
-        let mut x_max = f32::NEG_INFINITY;
-        let mut y_max = f32::NEG_INFINITY;
-        self.keyed_range.clear();
-        for (fi, kp) in features.keypoints.iter().enumerate() {
-            if let Some((cx0, cx1, cy0, cy1)) = grid.cell_range(kp.x_px, kp.y_px) {
-                x_min = x_min.min(kp.x_px);
-                y_min = y_min.min(kp.y_px);
-                x_max = x_max.max(kp.x_px);
-                y_max = y_max.max(kp.y_px);
-                self.keyed.push((fi as u32, 0));
-                self.keyed_range
-                    .push([cx0 as u32, cx1 as u32, cy0 as u32, cy1 as u32]);
-            }
-        }
-        let n = self.keyed.len();
-        self.f_starts.clear();
-        self.f_x.clear();
-        self.f_y.clear();
-        self.f_index.clear();
-        self.f_desc.clear();
-        self.f_range.clear();
-        self.f_state.clear();
-        self.fgeom = FeatureGeom::EMPTY;
-        if n == 0 {
-            self.f_starts.push(0);
-            return;
-        }
-        let (cell, cols, rows) = grid_dims(x_min, y_min, x_max, y_max, cell_size_px);
-        let geom = FeatureGeom {
-            x0: x_min,
-            y0: y_min,
-            inv_cell: 1.0 / cell,
-            cols,
-            rows,
-        };
-        self.fgeom = geom;
-        let n_cells = cols * rows;
-        self.f_starts.resize(n_cells + 1, 0);
-        for (fi, c) in self.keyed.iter_mut() {
-            let Some(kp) = features.keypoints.get(*fi as usize) else {
-                continue;
-            };
-            let cell = geom.cell_of(kp.x_px, kp.y_px);
-            *c = cell as u32;
-            if let Some(s) = self.f_starts.get_mut(cell + 1) {
-                *s += 1;
-            }
-        }
-        for i in 1..self.f_starts.len() {
-            self.f_starts[i] += self.f_starts[i - 1];
-        }
-        self.f_x.resize(n, 0.0);
-        self.f_y.resize(n, 0.0);
-        self.f_index.resize(n, u32::MAX);
-        self.f_desc.resize(n, [0u8; 128]);
-        self.f_range.resize(n, [1, 0, 1, 0]);
-        self.f_state.resize(n, FeatureState::EMPTY);
-        // Scatter, using the next free slot per cell (the starts shifted by one cell).
-        self.f_next.clear();
-        self.f_next
-            .extend_from_slice(self.f_starts.get(..n_cells).unwrap_or(&[]));
-        for (&(fi, c), &range) in self.keyed.iter().zip(&self.keyed_range) {
-            let (Some(kp), Some(desc), Some(slot)) = (
-                features.keypoints.get(fi as usize),
-                features.descriptors.get(fi as usize),
-                self.f_next.get_mut(c as usize),
-            ) else {
-                continue;
-            };
-            let s = *slot as usize;
-            *slot += 1;
-            if let (Some(x), Some(y), Some(i), Some(d), Some(r)) = (
-                self.f_x.get_mut(s),
-                self.f_y.get_mut(s),
-                self.f_index.get_mut(s),
-                self.f_desc.get_mut(s),
-                self.f_range.get_mut(s),
-            ) {
-                *x = kp.x_px;
-                *y = kp.y_px;
-                *i = fi;
-                *d = *desc;
-                *r = range;
-            }
-        }
-    }
-
-    /// Walks the projected points in row-major order of the feature cell they fall in (stable
-    /// by projected index) and folds every (feature, point) candidate pair into the features'
-    /// states.
-    ///
-    /// Consecutive points then look at the same few feature cells: the features' positions,
-    /// descriptors and states are read in one sweep and stay in L1/L2. Each point's own
-    /// descriptor is a random read into the map's table; it is prefetched
-    /// [`PREFETCH_AHEAD`] points ahead. Only the visiting order differs from the reference:
-    /// candidates are ranked by `(distance, key)`, independent of it.
-    fn scan_points(
+    /// The reference's feature loop as a two-stage pipeline: gather (and prefetch) the
+    /// candidates of feature k, then compute the distances and verdict of feature k - 1.
+    fn visit_features(
         &mut self,
-        grid: &mut Grid,
-        projected: &[ProjectedPoint],
+        grid: &Grid,
         map_descriptors: &[Descriptor],
+        features: &FrameFeatures,
         cfg: &MatchConfig,
+        stats: &mut MatchStats,
     ) {
-        let fg = self.fgeom;
-        if fg.cols == 0 {
-            return;
-        }
-        self.hits.clear();
-        self.hits.resize(self.f_x.len() + 1, 0);
-        self.hit_d2.clear();
-        self.hit_d2.resize(self.f_x.len() + 1, 0.0);
-        let n_fc = fg.cols * fg.rows;
-        // Per point: its feature cell (`u32::MAX`: skipped) and point-grid cell; the point
-        // grid's largest radius per cell; counts per feature cell (p_next[c + 1]).
-        self.p_cell.clear();
-        self.p_gcell.clear();
-        self.p_next.clear();
-        self.p_next.resize(n_fc + 1, 0);
-        for (p, &r) in projected.iter().zip(&self.radii) {
-            if r.is_nan() {
-                self.p_cell.push(u32::MAX);
-                self.p_gcell.push([0, 0]);
-                continue;
-            }
-            let (px, py) = (p.pixel_px[0], p.pixel_px[1]);
-            let c = fg.cell_of(px, py);
-            self.p_cell.push(c as u32);
-            if let Some(k) = self.p_next.get_mut(c + 1) {
-                *k += 1;
-            }
-            let (gx, gy) = grid.cell_xy(px, py);
-            self.p_gcell.push([gx as u32, gy as u32]);
-            if let Some(m) = grid.cell_max_radius.get_mut(gy * grid.cols + gx) {
-                *m = m.max(r.max(cfg.ratio_radius_px));
-            }
-        }
-        for i in 1..self.p_next.len() {
-            self.p_next[i] += self.p_next[i - 1];
-        }
-        let total = self.p_next.get(n_fc).copied().unwrap_or(0) as usize;
-        self.visit.clear();
-        self.visit.resize(total, VisitPoint::EMPTY);
-        for (pi, ((&c, &[gx, gy]), (p, &r))) in self
-            .p_cell
-            .iter()
-            .zip(&self.p_gcell)
-            .zip(projected.iter().zip(&self.radii))
-            .enumerate()
-        {
-            let Some(slot) = self.p_next.get_mut(c as usize) else {
+        // Visit features in cell order (neighbouring features share candidates, whose
+        // descriptors are then still in cache), as the reference does.
+        self.keyed.clear();
+        self.keyed.extend(
+            features
+                .keypoints
+                .iter()
+                .enumerate()
+                .filter_map(|(fi, kp)| grid.sort_key(kp.x_px, kp.y_px).map(|c| (fi as u32, c))),
+        );
+        counting_sort_into(
+            &self.keyed,
+            grid.cols * grid.rows,
+            &mut self.counts,
+            &mut self.order,
+        );
+        self.pending.clear();
+        let order = std::mem::take(&mut self.order);
+        for (k, &fi) in order.iter().enumerate() {
+            let Some(kp) = features.keypoints.get(fi as usize) else {
                 continue;
             };
-            let s = *slot as usize;
-            *slot += 1;
-            let (px, py) = (p.pixel_px[0], p.pixel_px[1]);
-            let rw = r.max(cfg.ratio_radius_px);
-            if let Some(v) = self.visit.get_mut(s) {
-                *v = VisitPoint {
-                    x: px,
-                    y: py,
-                    rw,
-                    r,
-                    cx: gx,
-                    cy: gy,
-                    pi: pi as u32,
-                    map_index: p.map_index,
-                };
+            if let Some(q) = order
+                .get(k + FEATURE_PREFETCH_AHEAD)
+                .and_then(|&ahead| features.descriptors.get(ahead as usize))
+            {
+                prefetch_descriptor(q);
             }
-        }
-        let visit = &self.visit;
-        let cols = fg.cols;
-        let mut cell_start = 0usize;
-        for (c, &cell_end) in self.p_next.iter().take(n_fc).enumerate() {
-            let (lo, hi) = (cell_start, cell_end as usize);
-            cell_start = hi;
-            let Some(points) = visit.get(lo..hi) else {
-                continue;
-            };
-            if points.is_empty() {
-                continue;
-            }
-            // The features of the 3x3 cells around this one, padded with far-away sentinels
-            // to a multiple of `NB_LANES` (they fail every circle test).
-            let (fcx, fcy) = (c % cols, c / cols);
-            let (x_lo_c, x_hi_c) = (fcx.saturating_sub(1), (fcx + 1).min(cols - 1));
-            let (y_lo_c, y_hi_c) = (fcy.saturating_sub(1), (fcy + 1).min(fg.rows - 1));
-            self.nb_x.clear();
-            self.nb_y.clear();
-            self.nb_slot.clear();
-            for fcy2 in y_lo_c..=y_hi_c {
-                let row = fcy2 * cols;
-                let a = self.f_starts.get(row + x_lo_c).copied().unwrap_or(0) as usize;
-                let b = self.f_starts.get(row + x_hi_c + 1).copied().unwrap_or(0) as usize;
-                if let (Some(xs), Some(ys)) = (self.f_x.get(a..b), self.f_y.get(a..b)) {
-                    self.nb_x.extend_from_slice(xs);
-                    self.nb_y.extend_from_slice(ys);
-                    self.nb_slot.extend(a as u32..b as u32);
-                }
-            }
-            while !self.nb_x.len().is_multiple_of(NB_LANES) {
-                self.nb_x.push(f32::INFINITY);
-                self.nb_y.push(f32::INFINITY);
-                self.nb_slot.push(u32::MAX);
-            }
-            // The fast path below applies when the cells in a point's reach lie within these
-            // bounds (in cell units; infinite at the grid's edges, where the cell range is
-            // clamped anyway).
-            let k_lx = if fcx == 0 {
-                f32::NEG_INFINITY
-            } else {
-                (fcx - 1) as f32
-            };
-            let k_hx = if fcx + 2 >= cols {
-                f32::INFINITY
-            } else {
-                (fcx + 2) as f32
-            };
-            let k_ly = if fcy == 0 {
-                f32::NEG_INFINITY
-            } else {
-                (fcy - 1) as f32
-            };
-            let k_hy = if fcy + 2 >= fg.rows {
-                f32::INFINITY
-            } else {
-                (fcy + 2) as f32
-            };
-            for (k, v) in points.iter().enumerate() {
-                if let Some(ahead) = visit.get(lo + k + PREFETCH_AHEAD) {
-                    if let Some(d) = map_descriptors.get(ahead.map_index as usize) {
+            self.gathering.clear();
+            let n_inside =
+                gather_candidates(grid, kp.x_px, kp.y_px, &mut self.gathering, &mut self.d2);
+            // A feature without a candidate inside its own circle is NoCandidate, with no
+            // distance computed (as in the reference): it does not enter the pipeline.
+            if n_inside > 0 {
+                self.gathering.feature = fi;
+                for &row in &self.gathering.map_rows {
+                    if let Some(d) = map_descriptors.get(row as usize) {
                         prefetch_descriptor(d);
                     }
                 }
-                let (px, py) = (v.x, v.y);
-                let (rw, r) = (v.rw, v.r);
-                let (rw2, rr) = (rw * rw, r * r);
-                // Conservative bound on |feature - point| for `d2 <= rw2` in f32, with slack for
-                // the rounding of the cell computations (performance only: the exact tests
-                // follow).
-                let reach = rw * 1.001 + 1e-3 + px.abs().max(py.abs()) * 1e-5;
-                // The arguments of the floors in `fg.range`: `floor(v) >= k` when `v >= k`
-                // and `floor(v) <= k - 1` when `v < k` (integer k), so these tests imply that
-                // `fg.range` lies within the 3x3 cells (NaN fails them: general path).
-                let lx = (px - reach - fg.x0) * fg.inv_cell;
-                let hx = (px + reach - fg.x0) * fg.inv_cell;
-                let ly = (py - reach - fg.y0) * fg.inv_cell;
-                let hy = (py + reach - fg.y0) * fg.inv_cell;
-                // The reference reaches a pair only through its cell tests on the point grid
-                // (they pass for nearly every hit), then the circle: the point's cell terms of
-                // `reaches`, hoisted (the same operations, so the same values).
-                let (cxu, cyu) = (v.cx as usize, v.cy as usize);
-                let c = cyu * grid.cols + cxu;
-                let m = grid.cell_max_radius.get(c).copied().unwrap_or(-1.0);
-                if m.is_nan() || m < 0.0 {
-                    // `reaches` fails for every feature: no candidate.
-                    continue;
-                }
-                let x_lo = grid.x0 + cxu as f32 * grid.cell;
-                let y_lo = grid.y0 + cyu as f32 * grid.cell;
-                let pc = PointCell {
-                    cx: v.cx,
-                    cy: v.cy,
-                    x_lo,
-                    x_hi: x_lo + grid.cell,
-                    y_lo,
-                    y_hi: y_lo + grid.cell,
-                    reach2: m * m * 1.0001 + 1e-3,
-                    rr,
-                };
-                self.cand_slot.clear();
-                self.cand_own.clear();
-                if lx >= k_lx && hx < k_hx && ly >= k_ly && hy < k_hy {
-                    // Fast path: the cells in reach are among the 3x3 around the point's cell.
-                    // Testing more features than needed changes nothing: candidates are
-                    // exactly the features that pass the circle and the cell tests.
-                    for ((xs, ys), slots) in self
-                        .nb_x
-                        .chunks_exact(NB_LANES)
-                        .zip(self.nb_y.chunks_exact(NB_LANES))
-                        .zip(self.nb_slot.chunks_exact(NB_LANES))
-                    {
-                        let mut d2s = [0.0f32; NB_LANES];
-                        for ((d2, &x), &y) in d2s.iter_mut().zip(xs).zip(ys) {
-                            // Same expression as the reference (feature minus point).
-                            let dx = x - px;
-                            let dy = y - py;
-                            *d2 = dx * dx + dy * dy;
-                        }
-                        let mut mask = 0u32;
-                        for (j, &d2) in d2s.iter().enumerate() {
-                            mask |= u32::from(d2 <= rw2) << j;
-                        }
-                        while mask != 0 {
-                            let j = mask.trailing_zeros() as usize;
-                            mask &= mask - 1;
-                            if let (Some(&s), Some(&d2)) = (slots.get(j), d2s.get(j)) {
-                                pc.accept(
-                                    s,
-                                    d2,
-                                    &self.f_x,
-                                    &self.f_y,
-                                    &self.f_range,
-                                    &mut self.cand_slot,
-                                    &mut self.cand_own,
-                                );
-                            }
-                        }
-                    }
-                } else {
-                    // General path, branch-free: every feature of the cells in range whose
-                    // position passes the ratio circle `d2 <= rw2` goes to `hits`.
-                    let Some((fx0, fx1, fy0, fy1)) = fg.range(px, py, reach) else {
-                        continue;
-                    };
-                    let mut n_hits = 0usize;
-                    for fcy2 in fy0..=fy1 {
-                        let row = fcy2 * cols;
-                        let a = self.f_starts.get(row + fx0).copied().unwrap_or(0) as usize;
-                        let b = self.f_starts.get(row + fx1 + 1).copied().unwrap_or(0) as usize;
-                        let (Some(xs), Some(ys)) = (self.f_x.get(a..b), self.f_y.get(a..b)) else {
-                            continue;
-                        };
-                        for (k, (&x, &y)) in xs.iter().zip(ys).enumerate() {
-                            let dx = x - px;
-                            let dy = y - py;
-                            let d2 = dx * dx + dy * dy;
-                            // `hits` has a slot per feature plus one: a point sees a feature
-                            // once.
-                            if let (Some(h), Some(hd)) =
-                                (self.hits.get_mut(n_hits), self.hit_d2.get_mut(n_hits))
-                            {
-                                *h = (a + k) as u32;
-                                *hd = d2;
-                            }
-                            n_hits += usize::from(d2 <= rw2);
-                        }
-                    }
-                    for (&s, &d2) in self
-                        .hits
-                        .get(..n_hits)
-                        .unwrap_or(&[])
-                        .iter()
-                        .zip(self.hit_d2.get(..n_hits).unwrap_or(&[]))
-                    {
-                        pc.accept(
-                            s,
-                            d2,
-                            &self.f_x,
-                            &self.f_y,
-                            &self.f_range,
-                            &mut self.cand_slot,
-                            &mut self.cand_own,
-                        );
-                    }
-                }
-                if self.cand_slot.is_empty() {
-                    continue;
-                }
-                let Some(pd) = map_descriptors.get(v.map_index as usize) else {
-                    continue;
-                };
-                self.dists.clear();
-                distances_sq_into(pd, &self.f_desc, &self.cand_slot, &mut self.dists);
-                let key = ((c as u64) << 32) | u64::from(v.pi);
-                for ((&s, &own), &d) in self.cand_slot.iter().zip(&self.cand_own).zip(&self.dists) {
-                    if let Some(st) = self.f_state.get_mut(s as usize) {
-                        st.push(key, d, own);
-                    }
-                }
+                std::mem::swap(&mut self.gathering, &mut self.pending);
+                // `gathering` now holds the previous pending feature (if any).
+                self.decide(grid, map_descriptors, features, cfg, stats);
             }
+        }
+        // The last pending feature.
+        std::mem::swap(&mut self.gathering, &mut self.pending);
+        self.decide(grid, map_descriptors, features, cfg, stats);
+        self.gathering.clear();
+        self.pending.clear();
+        self.order = order;
+    }
+
+    /// Distances, best two and verdict of the feature in `self.gathering` (the one that just
+    /// left the pipeline), as in the reference: the match is the best candidate inside its
+    /// own circle; the ratio test compares it with the best other candidate of the whole
+    /// neighbourhood.
+    fn decide(
+        &mut self,
+        grid: &Grid,
+        map_descriptors: &[Descriptor],
+        features: &FrameFeatures,
+        cfg: &MatchConfig,
+        stats: &mut MatchStats,
+    ) {
+        let c = &self.gathering;
+        let fi = c.feature;
+        let Some(q) = features.descriptors.get(fi as usize) else {
+            return;
+        };
+        self.dists.clear();
+        distances_sq_into(q, map_descriptors, &c.map_rows, &mut self.dists);
+        let mut b2 = BestTwo::EMPTY;
+        // First strict minimum among the candidates inside their own circle.
+        let mut inside_best = (usize::MAX, u32::MAX);
+        for (k, (&d, &own)) in self.dists.iter().zip(&c.own).enumerate() {
+            b2.push(k as u32, d);
+            if own && d < inside_best.1 {
+                inside_best = (k, d);
+            }
+        }
+        stats.distances_computed += u64::from(b2.candidates);
+        let Some(pos) = b2.best else {
+            return;
+        };
+        let (best_pos, best_d, other_d) = if c.own.get(pos as usize).copied().unwrap_or(false) {
+            (pos as usize, b2.best_distance_sq, b2.second_distance_sq)
+        } else {
+            (inside_best.0, inside_best.1, b2.best_distance_sq)
+        };
+        let pi = c
+            .local
+            .get(best_pos)
+            .and_then(|&l| grid.pidx.get(l as usize))
+            .copied()
+            .unwrap_or(u32::MAX);
+        if let Some(slot) = self.candidate.get_mut(fi as usize) {
+            *slot = verdict(cfg, pi, best_d, other_d, b2.candidates);
         }
     }
 }
 
-/// The terms of the reference's cell tests that depend only on a point's point-grid cell, and
-/// its squared own radius.
-struct PointCell {
-    cx: u32,
-    cy: u32,
-    x_lo: f32,
-    x_hi: f32,
-    y_lo: f32,
-    y_hi: f32,
-    /// `m² · 1.0001 + 1e-3` with `m` the cell's largest radius (as in `Grid::reaches`).
-    reach2: f32,
-    rr: f32,
-}
-
-impl PointCell {
-    /// Appends feature slot `s` (at squared pixel distance `d2`, inside the ratio circle) to
-    /// the candidates if the reference's cell tests pass for it: the point's cell is in the
-    /// feature's cell range and within the cell's largest radius of the feature
-    /// (`Grid::reaches` with the same operations); with its own-circle flag.
-    #[allow(clippy::too_many_arguments)]
-    #[inline(always)]
-    fn accept(
-        &self,
-        s: u32,
-        d2: f32,
-        f_x: &[f32],
-        f_y: &[f32],
-        f_range: &[[u32; 4]],
-        cand_slot: &mut Vec<u32>,
-        cand_own: &mut Vec<bool>,
-    ) {
-        let (Some(&x), Some(&y), Some(&[a0, a1, b0, b1])) = (
-            f_x.get(s as usize),
-            f_y.get(s as usize),
-            f_range.get(s as usize),
+/// The candidates of a feature at (x, y): every point of the reference's candidate cell runs
+/// whose ratio circle contains it (`d2 <= rw²`), in local order, with its own-circle flag
+/// (`d2 <= r²`). Returns how many are inside their own circle. `d2` is scratch space.
+///
+/// Per run of cells, one loop computes every squared pixel distance (the reference's
+/// expression, feature minus point; it vectorises) and a second, branch-free one compacts the
+/// indices of the points inside their ratio circle.
+#[inline]
+fn gather_candidates(
+    grid: &Grid,
+    x: f32,
+    y: f32,
+    out: &mut Candidates,
+    d2: &mut Vec<f32>,
+) -> usize {
+    let mut n_inside = 0usize;
+    grid.for_each_candidate_range(x, y, |a, b| {
+        let (Some(xs), Some(ys), Some(r2), Some(r2w)) = (
+            grid.xs.get(a..b),
+            grid.ys.get(a..b),
+            grid.r2.get(a..b),
+            grid.r2w.get(a..b),
         ) else {
             return;
         };
-        let ddy = (self.y_lo - y).max(0.0).max(y - self.y_hi);
-        let ddx = (self.x_lo - x).max(0.0).max(x - self.x_hi);
-        if self.cx >= a0
-            && self.cx <= a1
-            && self.cy >= b0
-            && self.cy <= b1
-            && ddx * ddx + ddy * ddy <= self.reach2
-        {
-            cand_slot.push(s);
-            cand_own.push(d2 <= self.rr);
+        d2.clear();
+        d2.extend(xs.iter().zip(ys).map(|(&px, &py)| {
+            let dx = x - px;
+            let dy = y - py;
+            dx * dx + dy * dy
+        }));
+        let start = out.local.len();
+        out.local.resize(start + d2.len(), 0);
+        let mut n = 0usize;
+        if let Some(dst) = out.local.get_mut(start..) {
+            for (k, (&d, &w)) in d2.iter().zip(r2w).enumerate() {
+                if let Some(slot) = dst.get_mut(n) {
+                    *slot = (a + k) as u32;
+                }
+                n += usize::from(d <= w);
+            }
         }
-    }
-}
-
-/// One projected point in [`Matcher`]'s visiting order: position, ratio-circle and own radius,
-/// point-grid cell, projected and map index.
-#[derive(Debug, Clone, Copy)]
-struct VisitPoint {
-    x: f32,
-    y: f32,
-    rw: f32,
-    r: f32,
-    cx: u32,
-    cy: u32,
-    pi: u32,
-    map_index: u32,
-}
-
-impl VisitPoint {
-    const EMPTY: VisitPoint = VisitPoint {
-        x: 0.0,
-        y: 0.0,
-        rw: 0.0,
-        r: 0.0,
-        cx: 0,
-        cy: 0,
-        pi: 0,
-        map_index: u32::MAX,
-    };
-}
-
-/// Geometry of the feature grid (cells of at least `cell_size_px` over the features' bounds).
-#[derive(Debug, Clone, Copy, Default)]
-struct FeatureGeom {
-    x0: f32,
-    y0: f32,
-    inv_cell: f32,
-    cols: usize,
-    rows: usize,
-}
-
-impl FeatureGeom {
-    const EMPTY: FeatureGeom = FeatureGeom {
-        x0: 0.0,
-        y0: 0.0,
-        inv_cell: 1.0,
-        cols: 0,
-        rows: 0,
-    };
-
-    /// Cell of a feature (clamped into the grid).
-    #[inline]
-    fn cell_of(&self, x: f32, y: f32) -> usize {
-        let cx = cell_index((x - self.x0) * self.inv_cell, self.cols);
-        let cy = cell_index((y - self.y0) * self.inv_cell, self.rows);
-        cy * self.cols + cx
-    }
-
-    /// Inclusive cell range `(cx0, cx1, cy0, cy1)` covering `[x - r, x + r] x [y - r, y + r]`,
-    /// `None` if it misses the grid. Every feature within that square lies in these cells:
-    /// the cell computation is monotonic in the coordinate.
-    #[inline]
-    fn range(&self, x: f32, y: f32, r: f32) -> Option<(usize, usize, usize, usize)> {
-        if self.cols == 0 {
-            return None;
+        out.local.truncate(start + n);
+        for &l in out.local.get(start..).unwrap_or(&[]) {
+            let k = l as usize - a;
+            let own = match (d2.get(k), r2.get(k)) {
+                (Some(&d), Some(&rr)) => d <= rr,
+                _ => false,
+            };
+            n_inside += usize::from(own);
+            out.own.push(own);
+            out.map_rows
+                .push(grid.didx.get(l as usize).copied().unwrap_or(u32::MAX));
         }
-        cell_span(
-            [
-                (x - r - self.x0) * self.inv_cell,
-                (x + r - self.x0) * self.inv_cell,
-                (y - r - self.y0) * self.inv_cell,
-                (y + r - self.y0) * self.inv_cell,
-            ],
-            self.cols,
-            self.rows,
-        )
-    }
+    });
+    n_inside
 }
 
 #[cfg(test)]
