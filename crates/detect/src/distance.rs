@@ -94,13 +94,18 @@ pub fn prefetch_descriptor(d: &Descriptor) {
     {
         use std::arch::x86_64::{_mm_prefetch, _MM_HINT_T0};
         let p = d.as_ptr().cast::<i8>();
+        // A 64-byte aligned descriptor spans two cache lines, any other three. Rows of a
+        // descriptor table share their alignment, so this branch is always predicted.
+        let third = !(p as usize).is_multiple_of(64);
         // SAFETY: `prefetch` (SSE, part of the x86_64 baseline) never faults and has no
-        // architectural effect; the addresses lie inside the 128-byte array (bytes 0, 64 and
-        // 127, so each of the up to three cache lines it spans is requested).
+        // architectural effect; the addresses lie inside the 128-byte array (bytes 0, 64 and,
+        // when the array is not 64-byte aligned, 127: each cache line it spans is requested).
         unsafe {
             _mm_prefetch::<_MM_HINT_T0>(p);
             _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(64));
-            _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(DESCRIPTOR_LEN - 1));
+            if third {
+                _mm_prefetch::<_MM_HINT_T0>(p.wrapping_add(DESCRIPTOR_LEN - 1));
+            }
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -200,11 +205,52 @@ pub fn distances_sq_into(
     indices: &[u32],
     out: &mut Vec<u32>,
 ) {
-    distances_sq_into_with(Kernel::best_available(), query, descriptors, indices, out);
+    distances_sq_into_with(
+        Kernel::best_available(),
+        query,
+        descriptors,
+        indices,
+        out,
+        &[],
+    );
 }
 
-/// [`distances_sq_into`] with a chosen kernel (falls back to scalar if the kernel cannot run
-/// here).
+/// [`distances_sq_into`] that also asks the CPU to load `descriptors[prefetch[k]]` (rows that
+/// will be needed soon), spreading those requests evenly over the distance loop: a burst of
+/// requests would overflow the core's outstanding-miss buffers and be dropped or stall.
+/// Performance only: the distances are the same.
+pub fn distances_sq_into_prefetching(
+    query: &Descriptor,
+    descriptors: &[Descriptor],
+    indices: &[u32],
+    out: &mut Vec<u32>,
+    prefetch: &[u32],
+) {
+    distances_sq_into_with(
+        Kernel::best_available(),
+        query,
+        descriptors,
+        indices,
+        out,
+        prefetch,
+    );
+}
+
+/// The prefetch requests due before distance `k` of `n` when `m` requests are spread over `n`
+/// distances: `prefetch[k m / n .. (k + 1) m / n]` (all of them by the end).
+#[inline(always)]
+fn prefetch_share(descriptors: &[Descriptor], prefetch: &[u32], k: usize, n: usize) {
+    let m = prefetch.len();
+    let (a, b) = (k * m / n, (k + 1) * m / n);
+    for &row in prefetch.get(a..b).unwrap_or(&[]) {
+        if let Some(d) = descriptors.get(row as usize) {
+            prefetch_descriptor(d);
+        }
+    }
+}
+
+/// [`distances_sq_into_prefetching`] with a chosen kernel (falls back to scalar if the kernel
+/// cannot run here); `prefetch` may be empty.
 #[allow(unsafe_code)]
 pub fn distances_sq_into_with(
     kernel: Kernel,
@@ -212,27 +258,36 @@ pub fn distances_sq_into_with(
     descriptors: &[Descriptor],
     indices: &[u32],
     out: &mut Vec<u32>,
+    prefetch: &[u32],
 ) {
     out.reserve(indices.len());
+    if indices.is_empty() {
+        prefetch_share(descriptors, prefetch, 0, 1);
+        return;
+    }
     match kernel {
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 if Kernel::best_available() == Kernel::Avx2 => {
             // SAFETY: AVX2 support was verified at run time by `best_available`.
-            unsafe { x86::distances_avx2(query, descriptors, indices, out) }
+            unsafe { x86::distances_avx2(query, descriptors, indices, out, prefetch) }
         }
         #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
-        Kernel::Neon => out.extend(
-            indices
-                .iter()
-                .filter_map(|&i| descriptors.get(i as usize))
-                .map(|d| neon::distance_sq_neon(query, d)),
-        ),
-        _ => out.extend(
-            indices
-                .iter()
-                .filter_map(|&i| descriptors.get(i as usize))
-                .map(|d| distance_sq_scalar(query, d)),
-        ),
+        Kernel::Neon => {
+            for (k, &i) in indices.iter().enumerate() {
+                prefetch_share(descriptors, prefetch, k, indices.len());
+                if let Some(d) = descriptors.get(i as usize) {
+                    out.push(neon::distance_sq_neon(query, d));
+                }
+            }
+        }
+        _ => {
+            for (k, &i) in indices.iter().enumerate() {
+                prefetch_share(descriptors, prefetch, k, indices.len());
+                if let Some(d) = descriptors.get(i as usize) {
+                    out.push(distance_sq_scalar(query, d));
+                }
+            }
+        }
     }
 }
 
@@ -309,6 +364,7 @@ mod x86 {
         descriptors: &[Descriptor],
         indices: &[u32],
         out: &mut Vec<u32>,
+        prefetch: &[u32],
     ) {
         // SAFETY: each load reads 32 bytes at offsets 0, 32, 64, 96 of a 128-byte array.
         let q = unsafe {
@@ -320,7 +376,8 @@ mod x86 {
             ]
         };
         let zero = _mm256_setzero_si256();
-        for &i in indices {
+        for (k, &i) in indices.iter().enumerate() {
+            super::prefetch_share(descriptors, prefetch, k, indices.len());
             let Some(d) = descriptors.get(i as usize) else {
                 continue;
             };
@@ -545,7 +602,7 @@ mod tests {
                 .collect();
             for k in Kernel::available() {
                 let mut got = vec![7u32];
-                distances_sq_into_with(k, &query, &descriptors, &indices, &mut got);
+                distances_sq_into_with(k, &query, &descriptors, &indices, &mut got, &indices);
                 assert_eq!(got[0], 7, "appends");
                 assert_eq!(&got[1..], &want[..], "{k:?}");
             }

@@ -16,7 +16,9 @@
 //!    the smallest distance wins (ties: the lower feature index); the others are unmatched
 //!    with reason [`UnmatchedReason::LostConflict`].
 
-use crate::distance::{best_two, distances_sq_into, prefetch_descriptor, BestTwo, Descriptor};
+use crate::distance::{
+    best_two, distances_sq_into_prefetching, prefetch_descriptor, BestTwo, Descriptor,
+};
 use crate::error::DetectError;
 use crate::features::FrameFeatures;
 use crate::projection::ProjectedPoint;
@@ -345,31 +347,39 @@ struct PointExtent {
 }
 
 impl PointExtent {
+    const EMPTY: PointExtent = PointExtent {
+        bounds: [
+            f32::INFINITY,
+            f32::INFINITY,
+            f32::NEG_INFINITY,
+            f32::NEG_INFINITY,
+        ],
+        max_radius: 0.0,
+        sum_ratio_radius_px: 0.0,
+        count: 0,
+    };
+
+    /// Folds in a point with radius `r` (left out if NaN).
+    #[inline]
+    fn add(&mut self, p: &ProjectedPoint, r: f32, ratio_radius_px: f32) {
+        if r.is_nan() {
+            return;
+        }
+        let [x_min, y_min, x_max, y_max] = &mut self.bounds;
+        *x_min = x_min.min(p.pixel_px[0]);
+        *y_min = y_min.min(p.pixel_px[1]);
+        *x_max = x_max.max(p.pixel_px[0]);
+        *y_max = y_max.max(p.pixel_px[1]);
+        let rw = r.max(ratio_radius_px);
+        self.max_radius = self.max_radius.max(rw);
+        self.sum_ratio_radius_px += f64::from(rw);
+        self.count += 1;
+    }
+
     fn of(projected: &[ProjectedPoint], radii: &[f32], ratio_radius_px: f32) -> PointExtent {
-        let mut ext = PointExtent {
-            bounds: [
-                f32::INFINITY,
-                f32::INFINITY,
-                f32::NEG_INFINITY,
-                f32::NEG_INFINITY,
-            ],
-            max_radius: 0.0,
-            sum_ratio_radius_px: 0.0,
-            count: 0,
-        };
+        let mut ext = PointExtent::EMPTY;
         for (p, &r) in projected.iter().zip(radii) {
-            if r.is_nan() {
-                continue;
-            }
-            let [x_min, y_min, x_max, y_max] = &mut ext.bounds;
-            *x_min = x_min.min(p.pixel_px[0]);
-            *y_min = y_min.min(p.pixel_px[1]);
-            *x_max = x_max.max(p.pixel_px[0]);
-            *y_max = y_max.max(p.pixel_px[1]);
-            let rw = r.max(ratio_radius_px);
-            ext.max_radius = ext.max_radius.max(rw);
-            ext.sum_ratio_radius_px += f64::from(rw);
-            ext.count += 1;
+            ext.add(p, r, ratio_radius_px);
         }
         ext
     }
@@ -485,76 +495,6 @@ impl Grid {
         self.cols = cols;
         self.rows = rows;
         self.cell_max_radius.resize(cols * rows, -1.0);
-    }
-
-    /// [`Matcher`]'s bucketing of the points into a grid shaped by [`Grid::set_geometry`]: the
-    /// same per-cell largest radii and local order (row-major cells, projected order within a
-    /// cell) as [`Grid::build`], with `didx` the map indices (descriptors are not gathered).
-    /// `cells` and `next` are scratch space. Points with a NaN radius are left out.
-    fn fill_points(
-        &mut self,
-        projected: &[ProjectedPoint],
-        radii: &[f32],
-        ratio_radius_px: f32,
-        cells: &mut Vec<u32>,
-        next: &mut Vec<u32>,
-    ) {
-        if self.cols == 0 {
-            return;
-        }
-        let n_cells = self.cols * self.rows;
-        self.starts.clear();
-        self.starts.resize(n_cells + 1, 0);
-        cells.clear();
-        for (p, &r) in projected.iter().zip(radii) {
-            if r.is_nan() {
-                cells.push(u32::MAX);
-                continue;
-            }
-            let c = self.cell_of(p.pixel_px[0], p.pixel_px[1]);
-            cells.push(c as u32);
-            if let Some(k) = self.starts.get_mut(c + 1) {
-                *k += 1;
-            }
-            if let Some(m) = self.cell_max_radius.get_mut(c) {
-                *m = m.max(r.max(ratio_radius_px));
-            }
-        }
-        for i in 1..self.starts.len() {
-            self.starts[i] += self.starts[i - 1];
-        }
-        let n = self.starts.get(n_cells).copied().unwrap_or(0) as usize;
-        self.xs.resize(n, 0.0);
-        self.ys.resize(n, 0.0);
-        self.r2.resize(n, 0.0);
-        self.r2w.resize(n, 0.0);
-        self.pidx.resize(n, u32::MAX);
-        self.didx.resize(n, u32::MAX);
-        next.clear();
-        next.extend_from_slice(self.starts.get(..n_cells).unwrap_or(&[]));
-        for (pi, ((p, &r), &c)) in projected.iter().zip(radii).zip(cells.iter()).enumerate() {
-            let Some(slot) = next.get_mut(c as usize) else {
-                continue;
-            };
-            let s = *slot as usize;
-            *slot += 1;
-            let rw = r.max(ratio_radius_px);
-            if let (Some(x), Some(y), Some(rr), Some(rrw), Some(i), Some(d)) = (
-                self.xs.get_mut(s),
-                self.ys.get_mut(s),
-                self.r2.get_mut(s),
-                self.r2w.get_mut(s),
-                self.pidx.get_mut(s),
-                self.didx.get_mut(s),
-            ) {
-                *x = p.pixel_px[0];
-                *y = p.pixel_px[1];
-                *rr = r * r;
-                *rrw = rw * rw;
-                *i = pi as u32;
-                *d = p.map_index;
-            }
-        }
     }
 
     /// The grid's geometry only: bounds, cell size, the largest radius overall and per cell
@@ -779,6 +719,20 @@ fn validate_inputs(
     cfg: &MatchConfig,
     seen: &mut Vec<u64>,
 ) -> Result<(), DetectError> {
+    validate_config(projected, features, cfg)?;
+    let mut ids = MapIndexCheck::new(map_descriptors.len(), seen);
+    for (pi, p) in projected.iter().enumerate() {
+        ids.check(projected, pi, p)?;
+    }
+    Ok(())
+}
+
+/// The config, the features and the number of projected points.
+fn validate_config(
+    projected: &[ProjectedPoint],
+    features: &FrameFeatures,
+    cfg: &MatchConfig,
+) -> Result<(), DetectError> {
     cfg.validate()?;
     features.validate()?;
     if u32::try_from(projected.len()).is_err() {
@@ -787,18 +741,40 @@ fn validate_inputs(
             count: projected.len(),
         });
     }
-    // Validate map indices and their uniqueness (one bit per map point).
-    seen.clear();
-    seen.resize(map_descriptors.len().div_ceil(64), 0);
-    for (pi, p) in projected.iter().enumerate() {
+    Ok(())
+}
+
+/// Checks that every projected point names an existing map point, and no point twice (one bit
+/// per map point), one point at a time so the check can share a pass with other work.
+struct MapIndexCheck<'a> {
+    map_len: usize,
+    seen: &'a mut Vec<u64>,
+}
+
+impl<'a> MapIndexCheck<'a> {
+    fn new(map_len: usize, seen: &'a mut Vec<u64>) -> MapIndexCheck<'a> {
+        seen.clear();
+        seen.resize(map_len.div_ceil(64), 0);
+        MapIndexCheck { map_len, seen }
+    }
+
+    /// Checks point `pi` (`p`) of `projected`; the first failing point in projected order
+    /// gives the error.
+    #[inline]
+    fn check(
+        &mut self,
+        projected: &[ProjectedPoint],
+        pi: usize,
+        p: &ProjectedPoint,
+    ) -> Result<(), DetectError> {
         let idx = p.map_index;
         let i = idx as usize;
         let (w, b) = (i / 64, 1u64 << (i % 64));
-        let Some(word) = seen.get_mut(w).filter(|_| i < map_descriptors.len()) else {
+        let Some(word) = self.seen.get_mut(w).filter(|_| i < self.map_len) else {
             return Err(DetectError::MapIndexOutOfRange {
                 projected_index: pi,
                 map_index: idx,
-                map_len: map_descriptors.len(),
+                map_len: self.map_len,
             });
         };
         if *word & b != 0 {
@@ -813,8 +789,8 @@ fn validate_inputs(
             });
         }
         *word |= b;
+        Ok(())
     }
-    Ok(())
 }
 
 /// Per feature: `Ok((projected index, distance, single candidate))` or why it failed.
@@ -1063,15 +1039,21 @@ impl Candidates {
 /// * the circle tests of a run of cells are two branch-free loops over contiguous coordinates
 ///   (squared pixel distances, which vectorise, then a compaction of the hits);
 /// * the descriptors are never copied: each feature's candidate descriptors (random rows of
-///   the map's table) are prefetched while the previous feature's distances are computed, a
-///   two-stage software pipeline that hides most of the memory latency;
+///   the map's table) are requested from memory, spread over the loop, while the previous
+///   feature's distances are computed ([`distances_sq_into_prefetching`]), a two-stage
+///   software pipeline that hides much of the memory latency;
 /// * every buffer, the point grid's included, is kept across calls (no allocation per frame
 ///   once the matcher has seen a frame as large).
 #[derive(Debug, Default)]
 pub struct Matcher {
     seen: Vec<u64>,
     radii: Vec<f32>,
+    /// The point grid's geometry, cell ranges and per-cell largest radii (its per-point arrays
+    /// stay empty: the points are in `points`).
     grid: Option<Grid>,
+    /// The projected points in the grid's local order (row-major cells, projected order within
+    /// a cell), as the reference's `Grid::build` orders them.
+    points: Vec<GridPoint>,
     /// Per projected point: its point-grid cell (`u32::MAX`: skipped).
     cells: Vec<u32>,
     next_slot: Vec<u32>,
@@ -1083,7 +1065,6 @@ pub struct Matcher {
     gathering: Candidates,
     pending: Candidates,
     dists: Vec<u32>,
-    d2: Vec<f32>,
     candidate: Vec<Verdict>,
     owner: Vec<(u32, u32)>,
 }
@@ -1102,25 +1083,23 @@ impl Matcher {
         features: &FrameFeatures,
         cfg: &MatchConfig,
     ) -> Result<MatchResult, DetectError> {
-        validate_inputs(projected, map_descriptors, features, cfg, &mut self.seen)?;
+        validate_config(projected, features, cfg)?;
+        // One pass: map indices (the reference's checks, same first error), radii, extent.
         self.radii.clear();
-        self.radii.extend(
-            projected
-                .iter()
-                .map(|p| effective_radius(p, cfg.max_radius_px)),
-        );
-        let ext = PointExtent::of(projected, &self.radii, cfg.ratio_radius_px);
+        self.radii.reserve(projected.len());
+        let mut ext = PointExtent::EMPTY;
+        let mut ids = MapIndexCheck::new(map_descriptors.len(), &mut self.seen);
+        for (pi, p) in projected.iter().enumerate() {
+            ids.check(projected, pi, p)?;
+            let r = effective_radius(p, cfg.max_radius_px);
+            self.radii.push(r);
+            ext.add(p, r, cfg.ratio_radius_px);
+        }
         let mut grid = self.grid.take().unwrap_or_else(Grid::empty);
         grid.set_geometry(ext.bounds, ext.max_radius, cfg.cell_size_px);
-        grid.fill_points(
-            projected,
-            &self.radii,
-            cfg.ratio_radius_px,
-            &mut self.cells,
-            &mut self.next_slot,
-        );
+        self.fill_points(&mut grid, projected, cfg.ratio_radius_px);
         let mut stats = MatchStats {
-            points_bucketed: grid.xs.len() as u32,
+            points_bucketed: self.points.len() as u32,
             grid_cells: (grid.cols * grid.rows) as u32,
             ..MatchStats::default()
         };
@@ -1132,6 +1111,65 @@ impl Matcher {
         }
         self.grid = Some(grid);
         Ok(finish(projected, &self.candidate, stats, &mut self.owner))
+    }
+
+    /// Buckets the points into `grid` (shaped by [`Grid::set_geometry`]): per-cell largest
+    /// radii, cell ranges, and `self.points` in local order, one record per point (a single
+    /// scattered write each). Points with a NaN radius are left out.
+    fn fill_points(&mut self, grid: &mut Grid, projected: &[ProjectedPoint], ratio_radius_px: f32) {
+        self.points.clear();
+        if grid.cols == 0 {
+            return;
+        }
+        let n_cells = grid.cols * grid.rows;
+        grid.starts.clear();
+        grid.starts.resize(n_cells + 1, 0);
+        self.cells.clear();
+        for (p, &r) in projected.iter().zip(&self.radii) {
+            if r.is_nan() {
+                self.cells.push(u32::MAX);
+                continue;
+            }
+            let c = grid.cell_of(p.pixel_px[0], p.pixel_px[1]);
+            self.cells.push(c as u32);
+            if let Some(k) = grid.starts.get_mut(c + 1) {
+                *k += 1;
+            }
+            if let Some(m) = grid.cell_max_radius.get_mut(c) {
+                *m = m.max(r.max(ratio_radius_px));
+            }
+        }
+        for i in 1..grid.starts.len() {
+            grid.starts[i] += grid.starts[i - 1];
+        }
+        let n = grid.starts.get(n_cells).copied().unwrap_or(0) as usize;
+        self.points.resize(n, GridPoint::default());
+        self.next_slot.clear();
+        self.next_slot
+            .extend_from_slice(grid.starts.get(..n_cells).unwrap_or(&[]));
+        for (pi, ((p, &r), &c)) in projected
+            .iter()
+            .zip(&self.radii)
+            .zip(&self.cells)
+            .enumerate()
+        {
+            let Some(slot) = self.next_slot.get_mut(c as usize) else {
+                continue;
+            };
+            let s = *slot as usize;
+            *slot += 1;
+            let rw = r.max(ratio_radius_px);
+            if let Some(gp) = self.points.get_mut(s) {
+                *gp = GridPoint {
+                    x: p.pixel_px[0],
+                    y: p.pixel_px[1],
+                    r2w: rw * rw,
+                    r2: r * r,
+                    projected_index: pi as u32,
+                    map_index: p.map_index,
+                };
+            }
+        }
     }
 
     /// The reference's feature loop as a two-stage pipeline: gather (and prefetch) the
@@ -1174,24 +1212,19 @@ impl Matcher {
             }
             self.gathering.clear();
             let n_inside =
-                gather_candidates(grid, kp.x_px, kp.y_px, &mut self.gathering, &mut self.d2);
+                gather_candidates(grid, &self.points, kp.x_px, kp.y_px, &mut self.gathering);
             // A feature without a candidate inside its own circle is NoCandidate, with no
             // distance computed (as in the reference): it does not enter the pipeline.
             if n_inside > 0 {
                 self.gathering.feature = fi;
-                for &row in &self.gathering.map_rows {
-                    if let Some(d) = map_descriptors.get(row as usize) {
-                        prefetch_descriptor(d);
-                    }
-                }
                 std::mem::swap(&mut self.gathering, &mut self.pending);
                 // `gathering` now holds the previous pending feature (if any).
-                self.decide(grid, map_descriptors, features, cfg, stats);
+                self.decide(map_descriptors, features, cfg, stats);
             }
         }
         // The last pending feature.
         std::mem::swap(&mut self.gathering, &mut self.pending);
-        self.decide(grid, map_descriptors, features, cfg, stats);
+        self.decide(map_descriptors, features, cfg, stats);
         self.gathering.clear();
         self.pending.clear();
         self.order = order;
@@ -1203,7 +1236,6 @@ impl Matcher {
     /// neighbourhood.
     fn decide(
         &mut self,
-        grid: &Grid,
         map_descriptors: &[Descriptor],
         features: &FrameFeatures,
         cfg: &MatchConfig,
@@ -1215,7 +1247,14 @@ impl Matcher {
             return;
         };
         self.dists.clear();
-        distances_sq_into(q, map_descriptors, &c.map_rows, &mut self.dists);
+        // While these distances are computed, the next feature's candidates are requested.
+        distances_sq_into_prefetching(
+            q,
+            map_descriptors,
+            &c.map_rows,
+            &mut self.dists,
+            &self.pending.map_rows,
+        );
         let mut b2 = BestTwo::EMPTY;
         // First strict minimum among the candidates inside their own circle.
         let mut inside_best = (usize::MAX, u32::MAX);
@@ -1237,68 +1276,73 @@ impl Matcher {
         let pi = c
             .local
             .get(best_pos)
-            .and_then(|&l| grid.pidx.get(l as usize))
-            .copied()
-            .unwrap_or(u32::MAX);
+            .and_then(|&l| self.points.get(l as usize))
+            .map_or(u32::MAX, |p| p.projected_index);
         if let Some(slot) = self.candidate.get_mut(fi as usize) {
             *slot = verdict(cfg, pi, best_d, other_d, b2.candidates);
         }
     }
 }
 
+/// One projected point in [`Matcher`]'s grid: centre, squared ratio-circle and own radius,
+/// projected and map index.
+#[derive(Debug, Clone, Copy, Default)]
+struct GridPoint {
+    x: f32,
+    y: f32,
+    /// `max(r, ratio_radius_px)²`.
+    r2w: f32,
+    /// `r²`.
+    r2: f32,
+    projected_index: u32,
+    map_index: u32,
+}
+
 /// The candidates of a feature at (x, y): every point of the reference's candidate cell runs
-/// whose ratio circle contains it (`d2 <= rw²`), in local order, with its own-circle flag
-/// (`d2 <= r²`). Returns how many are inside their own circle. `d2` is scratch space.
+/// whose ratio circle contains it (`d2 <= rw²`, the reference's expression, feature minus
+/// point), in local order, with its own-circle flag (`d2 <= r²`). Returns how many are inside
+/// their own circle.
 ///
-/// Per run of cells, one loop computes every squared pixel distance (the reference's
-/// expression, feature minus point; it vectorises) and a second, branch-free one compacts the
-/// indices of the points inside their ratio circle.
+/// Per run of cells, a branch-free loop compacts the local indices of the hits; the few hits
+/// then get their flags and map rows.
 #[inline]
 fn gather_candidates(
     grid: &Grid,
+    points: &[GridPoint],
     x: f32,
     y: f32,
     out: &mut Candidates,
-    d2: &mut Vec<f32>,
 ) -> usize {
     let mut n_inside = 0usize;
     grid.for_each_candidate_range(x, y, |a, b| {
-        let (Some(xs), Some(ys), Some(r2), Some(r2w)) = (
-            grid.xs.get(a..b),
-            grid.ys.get(a..b),
-            grid.r2.get(a..b),
-            grid.r2w.get(a..b),
-        ) else {
+        let Some(run) = points.get(a..b) else {
             return;
         };
-        d2.clear();
-        d2.extend(xs.iter().zip(ys).map(|(&px, &py)| {
-            let dx = x - px;
-            let dy = y - py;
-            dx * dx + dy * dy
-        }));
         let start = out.local.len();
-        out.local.resize(start + d2.len(), 0);
+        out.local.resize(start + run.len(), 0);
         let mut n = 0usize;
         if let Some(dst) = out.local.get_mut(start..) {
-            for (k, (&d, &w)) in d2.iter().zip(r2w).enumerate() {
+            for (k, p) in run.iter().enumerate() {
+                let dx = x - p.x;
+                let dy = y - p.y;
+                let d2 = dx * dx + dy * dy;
                 if let Some(slot) = dst.get_mut(n) {
                     *slot = (a + k) as u32;
                 }
-                n += usize::from(d <= w);
+                n += usize::from(d2 <= p.r2w);
             }
         }
         out.local.truncate(start + n);
         for &l in out.local.get(start..).unwrap_or(&[]) {
-            let k = l as usize - a;
-            let own = match (d2.get(k), r2.get(k)) {
-                (Some(&d), Some(&rr)) => d <= rr,
-                _ => false,
+            let Some(p) = points.get(l as usize) else {
+                continue;
             };
+            let dx = x - p.x;
+            let dy = y - p.y;
+            let own = dx * dx + dy * dy <= p.r2;
             n_inside += usize::from(own);
             out.own.push(own);
-            out.map_rows
-                .push(grid.didx.get(l as usize).copied().unwrap_or(u32::MAX));
+            out.map_rows.push(p.map_index);
         }
     });
     n_inside

@@ -110,7 +110,9 @@ pub fn pixel_covariance(
 }
 
 /// [`pixel_covariance`] from the 3x3 blocks of the pose covariance (`Σtt`, `Σtω`, `Σωω`):
-/// `Σ_pc = Σtt - Σtω[p]×ᵀ - [p]×Σωt + [p]×Σωω[p]×ᵀ` (fewer operations than the 2x6 product).
+/// `Σ_pc = Σtt - Σtω[p]×ᵀ - [p]×Σωt + [p]×Σωω[p]×ᵀ`. The form the projection used until
+/// [`RadiusRule`]'s factored product replaced it; tests compare the two.
+#[cfg(test)]
 fn pixel_covariance_blocks(
     pc: &Vector3<f64>,
     jac: &Matrix2x3<f64>,
@@ -147,12 +149,22 @@ fn spectral_norm_bound(m: &Matrix3<f64>) -> f64 {
 /// the floor too, so the result is identical.
 struct RadiusRule {
     mode: RadiusMode,
-    s_tt: Matrix3<f64>,
-    s_tw: Matrix3<f64>,
-    s_ww: Matrix3<f64>,
     kp_var: f64,
+    /// How [`RadiusRule::pixel_covariance`] reduces the pose covariance.
+    factor: CovFactor,
     /// `(a, b, c, floor² / k², floor as f32)` when the shortcut applies.
     floor: Option<(f64, f64, f64, f64, f32)>,
+}
+
+/// The pose covariance as [`RadiusRule::pixel_covariance`] uses it, symmetrised as the block
+/// formula reads it (`Σtt`, `Σtω`, `Σtωᵀ`, `Σωω`), in the order `(t, ω)`.
+#[derive(Debug, Clone, Copy)]
+enum CovFactor {
+    /// Row-major lower Cholesky factor `L` (`Σ = L Lᵀ`) of a positive-definite covariance:
+    /// `J Σ Jᵀ = (Lᵀ Bᵀ)ᵀ (Lᵀ Bᵀ)`, 2 x 21 products for `Lᵀ Bᵀ`.
+    Cholesky([[f64; 6]; 6]),
+    /// The symmetrised matrix itself (semi-definite, indefinite or not finite).
+    Full([[f64; 6]; 6]),
 }
 
 impl RadiusRule {
@@ -183,14 +195,87 @@ impl RadiusRule {
             }
             _ => None,
         };
+        let mut sym = Matrix6::zeros();
+        sym.fixed_view_mut::<3, 3>(0, 0).copy_from(&s_tt);
+        sym.fixed_view_mut::<3, 3>(0, 3).copy_from(&s_tw);
+        sym.fixed_view_mut::<3, 3>(3, 0)
+            .copy_from(&s_tw.transpose());
+        sym.fixed_view_mut::<3, 3>(3, 3).copy_from(&s_ww);
+        let rows = |m: &Matrix6<f64>| -> [[f64; 6]; 6] {
+            std::array::from_fn(|i| std::array::from_fn(|j| m[(i, j)]))
+        };
+        // Symmetrise Σtt and Σωω too (the block formula's products are symmetric in them only
+        // up to rounding; Cholesky reads the lower triangle).
+        let sym = (sym + sym.transpose()) * 0.5;
+        let factor = match sym.cholesky() {
+            Some(ch) if sym.iter().all(|v| v.is_finite()) => CovFactor::Cholesky(rows(&ch.l())),
+            _ => CovFactor::Full(rows(&sym)),
+        };
         RadiusRule {
             mode: *mode,
-            s_tt,
-            s_tw,
-            s_ww,
             kp_var,
+            factor,
             floor,
         }
+    }
+
+    /// The 2x2 pixel covariance `J A Σ Aᵀ Jᵀ + σ_kp² I` with `A = [I, -[p]×]` (the block
+    /// formula `Σ_pc = Σtt - Σtω[p]×ᵀ - [p]×Σωt + [p]×Σωω[p]×ᵀ`, equal up to rounding), in
+    /// about half its operations: the rows of `J A` are `(j_a, p × j_a)`, and with a Cholesky factor the
+    /// product is three dot products of `Lᵀ (J A)ᵀ`'s columns.
+    #[inline]
+    fn pixel_covariance(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> Matrix2<f64> {
+        let row = |a: usize| -> [f64; 6] {
+            let (jx, jy, jz) = (jac[(a, 0)], jac[(a, 1)], jac[(a, 2)]);
+            [
+                jx,
+                jy,
+                jz,
+                pc.y * jz - pc.z * jy,
+                pc.z * jx - pc.x * jz,
+                pc.x * jy - pc.y * jx,
+            ]
+        };
+        let (b0, b1) = (row(0), row(1));
+        let (c00, c01, c11) = match &self.factor {
+            CovFactor::Cholesky(l) => {
+                // w_a = Lᵀ b_a: w_a[k] = sum over i >= k of L[i][k] b_a[i].
+                let mut w0 = [0.0; 6];
+                let mut w1 = [0.0; 6];
+                for k in 0..6 {
+                    let (mut s0, mut s1) = (0.0, 0.0);
+                    for i in k..6 {
+                        s0 += l[i][k] * b0[i];
+                        s1 += l[i][k] * b1[i];
+                    }
+                    w0[k] = s0;
+                    w1[k] = s1;
+                }
+                let dot = |a: &[f64; 6], b: &[f64; 6]| -> f64 {
+                    a.iter().zip(b).map(|(x, y)| x * y).sum()
+                };
+                (dot(&w0, &w0), dot(&w0, &w1), dot(&w1, &w1))
+            }
+            CovFactor::Full(m) => {
+                // t_a = Σ b_a, then b_a · t_b.
+                let mut t0 = [0.0; 6];
+                let mut t1 = [0.0; 6];
+                for (i, mi) in m.iter().enumerate() {
+                    let (mut s0, mut s1) = (0.0, 0.0);
+                    for (&mij, (&x0, &x1)) in mi.iter().zip(b0.iter().zip(&b1)) {
+                        s0 += mij * x0;
+                        s1 += mij * x1;
+                    }
+                    t0[i] = s0;
+                    t1[i] = s1;
+                }
+                let dot = |a: &[f64; 6], b: &[f64; 6]| -> f64 {
+                    a.iter().zip(b).map(|(x, y)| x * y).sum()
+                };
+                (dot(&b0, &t0), dot(&b0, &t1), dot(&b1, &t1))
+            }
+        };
+        Matrix2::new(c00 + self.kp_var, c01, c01, c11 + self.kp_var)
     }
 
     /// The floor, if the bound proves that the radius is at it.
@@ -205,9 +290,7 @@ impl RadiusRule {
     /// `mode.radius_px(|| pixel covariance)`, computed in full.
     #[inline]
     fn full_radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
-        self.mode.radius_px(|| {
-            pixel_covariance_blocks(pc, jac, &self.s_tt, &self.s_tw, &self.s_ww, self.kp_var)
-        })
+        self.mode.radius_px(|| self.pixel_covariance(pc, jac))
     }
 
     /// Same value as `mode.radius_px(|| pixel covariance)`.
@@ -867,12 +950,19 @@ mod tests {
         let mut g = Gauss(17);
         let mut skipped = 0;
         let mut total = 0;
+        let (mut factored, mut unfactored) = (0, 0);
         for trial in 0..200 {
             let scale = 10f64.powf(-5.0 + 4.0 * g.uniform());
             let a = Matrix6::from_fn(|_, _| g.normal() * scale);
             let mut cov = a * a.transpose();
             if trial % 10 == 0 {
                 cov[(0, 4)] += scale * scale * 3.0; // not symmetric / not PSD
+            }
+            if trial % 10 == 5 {
+                // Singular (no attitude error, as a fixed-attitude prior): no Cholesky factor.
+                cov.fixed_view_mut::<3, 3>(3, 3).fill(0.0);
+                cov.fixed_view_mut::<3, 3>(0, 3).fill(0.0);
+                cov.fixed_view_mut::<3, 3>(3, 0).fill(0.0);
             }
             let cov = PoseCovariance { cov };
             let mode = RadiusMode::FromCovariance {
@@ -882,6 +972,10 @@ mod tests {
                 keypoint_sigma_px: if trial % 3 == 0 { 0.0 } else { 1.0 },
             };
             let rule = RadiusRule::new(&mode, &cov);
+            match rule.factor {
+                CovFactor::Cholesky(_) => factored += 1,
+                CovFactor::Full(_) => unfactored += 1,
+            }
             let mut stream = RadiusStream::new(&rule);
             for _ in 0..300 {
                 let ray = cam
@@ -889,16 +983,20 @@ mod tests {
                     .expect("ray");
                 let pc = ray * (0.5 + 19.5 * g.uniform());
                 let (_, jac) = cam.project_with_jacobian(&pc).expect("proj");
-                let want = mode.radius_px(|| {
-                    pixel_covariance_blocks(
-                        &pc,
-                        &jac,
-                        &rule.s_tt,
-                        &rule.s_tw,
-                        &rule.s_ww,
-                        mode.keypoint_sigma_px().powi(2),
-                    )
-                });
+                let blocks = pixel_covariance_blocks(
+                    &pc,
+                    &jac,
+                    &cov.cov.fixed_view::<3, 3>(0, 0).into_owned(),
+                    &cov.cov.fixed_view::<3, 3>(0, 3).into_owned(),
+                    &cov.cov.fixed_view::<3, 3>(3, 3).into_owned(),
+                    mode.keypoint_sigma_px().powi(2),
+                );
+                let fast = rule.pixel_covariance(&pc, &jac);
+                assert!(
+                    (fast - blocks).norm() <= 1e-9 * blocks.norm(),
+                    "trial {trial}: {fast} vs {blocks}"
+                );
+                let want = mode.radius_px(|| fast);
                 let got = rule.radius_px(&pc, &jac);
                 assert_eq!(stream.radius_px(&pc, &jac).to_bits(), want.to_bits());
                 assert_eq!(
@@ -918,6 +1016,10 @@ mod tests {
         assert!(
             skipped > total / 10 && skipped < total,
             "{skipped} of {total}"
+        );
+        assert!(
+            factored > 100 && unfactored >= 20,
+            "both products: {factored} factored, {unfactored} not"
         );
         // Fixed radii never take the shortcut.
         let fixed = RadiusRule::new(
