@@ -236,16 +236,35 @@ pub fn distances_sq_into_prefetching(
     );
 }
 
-/// The prefetch requests due before distance `k` of `n` when `m` requests are spread over `n`
-/// distances: `prefetch[k m / n .. (k + 1) m / n]` (all of them by the end).
-#[inline(always)]
-fn prefetch_share(descriptors: &[Descriptor], prefetch: &[u32], k: usize, n: usize) {
-    let m = prefetch.len();
-    let (a, b) = (k * m / n, (k + 1) * m / n);
-    for &row in prefetch.get(a..b).unwrap_or(&[]) {
-        if let Some(d) = descriptors.get(row as usize) {
-            prefetch_descriptor(d);
+/// Spreads prefetch requests over a loop: `per` requests (`ceil(m / n)` for `m` requests over
+/// `n` iterations) are issued before each iteration, from a cursor, without divisions in the
+/// loop.
+struct PrefetchSpread<'a> {
+    rows: &'a [u32],
+    per: usize,
+    next: usize,
+}
+
+impl<'a> PrefetchSpread<'a> {
+    #[inline(always)]
+    fn new(rows: &'a [u32], iterations: usize) -> PrefetchSpread<'a> {
+        PrefetchSpread {
+            rows,
+            per: rows.len().div_ceil(iterations.max(1)),
+            next: 0,
         }
+    }
+
+    /// Issues the next share of requests.
+    #[inline(always)]
+    fn step(&mut self, descriptors: &[Descriptor]) {
+        let end = (self.next + self.per).min(self.rows.len());
+        for &row in self.rows.get(self.next..end).unwrap_or(&[]) {
+            if let Some(d) = descriptors.get(row as usize) {
+                prefetch_descriptor(d);
+            }
+        }
+        self.next = end;
     }
 }
 
@@ -261,28 +280,29 @@ pub fn distances_sq_into_with(
     prefetch: &[u32],
 ) {
     out.reserve(indices.len());
+    let mut spread = PrefetchSpread::new(prefetch, indices.len());
     if indices.is_empty() {
-        prefetch_share(descriptors, prefetch, 0, 1);
+        spread.step(descriptors);
         return;
     }
     match kernel {
         #[cfg(target_arch = "x86_64")]
         Kernel::Avx2 if Kernel::best_available() == Kernel::Avx2 => {
             // SAFETY: AVX2 support was verified at run time by `best_available`.
-            unsafe { x86::distances_avx2(query, descriptors, indices, out, prefetch) }
+            unsafe { x86::distances_avx2(query, descriptors, indices, out, spread) }
         }
         #[cfg(all(target_arch = "aarch64", target_feature = "neon"))]
         Kernel::Neon => {
-            for (k, &i) in indices.iter().enumerate() {
-                prefetch_share(descriptors, prefetch, k, indices.len());
+            for &i in indices {
+                spread.step(descriptors);
                 if let Some(d) = descriptors.get(i as usize) {
                     out.push(neon::distance_sq_neon(query, d));
                 }
             }
         }
         _ => {
-            for (k, &i) in indices.iter().enumerate() {
-                prefetch_share(descriptors, prefetch, k, indices.len());
+            for &i in indices {
+                spread.step(descriptors);
                 if let Some(d) = descriptors.get(i as usize) {
                     out.push(distance_sq_scalar(query, d));
                 }
@@ -364,7 +384,7 @@ mod x86 {
         descriptors: &[Descriptor],
         indices: &[u32],
         out: &mut Vec<u32>,
-        prefetch: &[u32],
+        mut spread: super::PrefetchSpread<'_>,
     ) {
         // SAFETY: each load reads 32 bytes at offsets 0, 32, 64, 96 of a 128-byte array.
         let q = unsafe {
@@ -376,8 +396,8 @@ mod x86 {
             ]
         };
         let zero = _mm256_setzero_si256();
-        for (k, &i) in indices.iter().enumerate() {
-            super::prefetch_share(descriptors, prefetch, k, indices.len());
+        for &i in indices {
+            spread.step(descriptors);
             let Some(d) = descriptors.get(i as usize) else {
                 continue;
             };

@@ -16,9 +16,7 @@
 //!    the smallest distance wins (ties: the lower feature index); the others are unmatched
 //!    with reason [`UnmatchedReason::LostConflict`].
 
-use crate::distance::{
-    best_two, distances_sq_into_prefetching, prefetch_descriptor, BestTwo, Descriptor,
-};
+use crate::distance::{best_two, distances_sq_into_prefetching, prefetch_descriptor, Descriptor};
 use crate::error::DetectError;
 use crate::features::FrameFeatures;
 use crate::projection::ProjectedPoint;
@@ -1255,23 +1253,37 @@ impl Matcher {
             &mut self.dists,
             &self.pending.map_rows,
         );
-        let mut b2 = BestTwo::EMPTY;
-        // First strict minimum among the candidates inside their own circle.
-        let mut inside_best = (usize::MAX, u32::MAX);
+        // `BestTwo::push` and the first strict minimum inside the own circles, without
+        // data-dependent branches: candidates ranked by `(distance << 32) | position`, which
+        // orders like "smaller distance, then earlier" (ties keep the earlier as the best and
+        // become the second).
+        let mut best = u64::MAX;
+        let mut second_d = u32::MAX;
+        let mut inside = u64::MAX;
         for (k, (&d, &own)) in self.dists.iter().zip(&c.own).enumerate() {
-            b2.push(k as u32, d);
-            if own && d < inside_best.1 {
-                inside_best = (k, d);
-            }
+            let cand = (u64::from(d) << 32) | k as u64;
+            let lt = cand < best;
+            second_d = if lt {
+                (best >> 32) as u32
+            } else {
+                second_d.min(d)
+            };
+            best = best.min(cand);
+            inside = if own { inside.min(cand) } else { inside };
         }
-        stats.distances_computed += u64::from(b2.candidates);
-        let Some(pos) = b2.best else {
+        let candidates = self.dists.len() as u32;
+        stats.distances_computed += u64::from(candidates);
+        if best == u64::MAX || inside == u64::MAX {
             return;
-        };
-        let (best_pos, best_d, other_d) = if c.own.get(pos as usize).copied().unwrap_or(false) {
-            (pos as usize, b2.best_distance_sq, b2.second_distance_sq)
+        }
+        let (best_pos, best_d, other_d) = if inside == best {
+            ((best & 0xFFFF_FFFF) as usize, (best >> 32) as u32, second_d)
         } else {
-            (inside_best.0, inside_best.1, b2.best_distance_sq)
+            (
+                (inside & 0xFFFF_FFFF) as usize,
+                (inside >> 32) as u32,
+                (best >> 32) as u32,
+            )
         };
         let pi = c
             .local
@@ -1279,7 +1291,7 @@ impl Matcher {
             .and_then(|&l| self.points.get(l as usize))
             .map_or(u32::MAX, |p| p.projected_index);
         if let Some(slot) = self.candidate.get_mut(fi as usize) {
-            *slot = verdict(cfg, pi, best_d, other_d, b2.candidates);
+            *slot = verdict(cfg, pi, best_d, other_d, candidates);
         }
     }
 }
