@@ -205,14 +205,7 @@ pub fn distances_sq_into(
     indices: &[u32],
     out: &mut Vec<u32>,
 ) {
-    distances_sq_into_with(
-        Kernel::best_available(),
-        query,
-        descriptors,
-        indices,
-        out,
-        &[],
-    );
+    distances_sq_into_prefetching(query, descriptors, indices, out, &[]);
 }
 
 /// [`distances_sq_into`] that also asks the CPU to load `descriptors[prefetch[k]]` (rows that

@@ -388,41 +388,8 @@ impl Grid {
     /// cell's largest radius unset (`-1`): the geometry [`Grid::shape`] gives for points with
     /// these bounds and this largest radius.
     fn with_bounds(bounds: [f32; 4], max_radius: f32, cell_size_px: f32) -> Grid {
-        let [x_min, y_min, x_max, y_max] = bounds;
-        let mut grid = Grid {
-            x0: 0.0,
-            y0: 0.0,
-            x1: 0.0,
-            y1: 0.0,
-            cell: 1.0,
-            inv_cell: 1.0,
-            cols: 0,
-            rows: 0,
-            max_radius,
-            starts: vec![0],
-            cell_max_radius: Vec::new(),
-            xs: Vec::new(),
-            ys: Vec::new(),
-            r2: Vec::new(),
-            r2w: Vec::new(),
-            pidx: Vec::new(),
-            desc: Vec::new(),
-            didx: Vec::new(),
-            gathered: false,
-        };
-        if x_min > x_max || y_min > y_max {
-            return grid;
-        }
-        let (cell, cols, rows) = grid_dims(x_min, y_min, x_max, y_max, cell_size_px);
-        grid.x0 = x_min;
-        grid.y0 = y_min;
-        grid.x1 = x_max;
-        grid.y1 = y_max;
-        grid.cell = cell;
-        grid.inv_cell = 1.0 / cell;
-        grid.cols = cols;
-        grid.rows = rows;
-        grid.cell_max_radius = vec![-1.0; cols * rows];
+        let mut grid = Grid::empty();
+        grid.set_geometry(bounds, max_radius, cell_size_px);
         grid
     }
 
@@ -467,27 +434,22 @@ impl Grid {
         self.desc.clear();
         self.didx.clear();
         self.gathered = false;
-        if x_min > x_max || y_min > y_max {
-            *self = Grid {
-                starts: std::mem::take(&mut self.starts),
-                cell_max_radius: std::mem::take(&mut self.cell_max_radius),
-                xs: std::mem::take(&mut self.xs),
-                ys: std::mem::take(&mut self.ys),
-                r2: std::mem::take(&mut self.r2),
-                r2w: std::mem::take(&mut self.r2w),
-                pidx: std::mem::take(&mut self.pidx),
-                desc: std::mem::take(&mut self.desc),
-                didx: std::mem::take(&mut self.didx),
-                max_radius,
-                ..Grid::empty()
-            };
-            return;
-        }
-        let (cell, cols, rows) = grid_dims(x_min, y_min, x_max, y_max, cell_size_px);
-        self.x0 = x_min;
-        self.y0 = y_min;
-        self.x1 = x_max;
-        self.y1 = y_max;
+        // Empty bounds: no cells (the geometry of `Grid::empty`).
+        let (x0, y0, x1, y1, (cell, cols, rows)) = if x_min > x_max || y_min > y_max {
+            (0.0, 0.0, 0.0, 0.0, (1.0, 0, 0))
+        } else {
+            (
+                x_min,
+                y_min,
+                x_max,
+                y_max,
+                grid_dims(x_min, y_min, x_max, y_max, cell_size_px),
+            )
+        };
+        self.x0 = x0;
+        self.y0 = y0;
+        self.x1 = x1;
+        self.y1 = y1;
         self.cell = cell;
         self.inv_cell = 1.0 / cell;
         self.cols = cols;

@@ -116,11 +116,12 @@ pub fn pixel_covariance(
 fn pixel_covariance_blocks(
     pc: &Vector3<f64>,
     jac: &Matrix2x3<f64>,
-    s_tt: &Matrix3<f64>,
-    s_tw: &Matrix3<f64>,
-    s_ww: &Matrix3<f64>,
+    cov: &PoseCovariance,
     kp_var: f64,
 ) -> Matrix2<f64> {
+    let s_tt: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 0).into_owned();
+    let s_tw: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 3).into_owned();
+    let s_ww: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(3, 3).into_owned();
     let sk = skew(pc);
     let s_pc = s_tt - s_tw * sk.transpose() - sk * s_tw.transpose() + sk * s_ww * sk.transpose();
     jac * s_pc * jac.transpose() + Matrix2::identity() * kp_var
@@ -897,14 +898,7 @@ mod tests {
         let pc = Vector3::new(0.7, -0.4, 3.2);
         let (_, jac) = cam.project_with_jacobian(&pc).expect("proj");
         let full = pixel_covariance(&pc, &jac, &cov, 1.5);
-        let blocks = pixel_covariance_blocks(
-            &pc,
-            &jac,
-            &cov.cov.fixed_view::<3, 3>(0, 0).into_owned(),
-            &cov.cov.fixed_view::<3, 3>(0, 3).into_owned(),
-            &cov.cov.fixed_view::<3, 3>(3, 3).into_owned(),
-            2.25,
-        );
+        let blocks = pixel_covariance_blocks(&pc, &jac, &cov, 2.25);
         assert!(
             (full - blocks).norm() < 1e-9 * full.norm(),
             "{full} vs {blocks}"
@@ -983,14 +977,8 @@ mod tests {
                     .expect("ray");
                 let pc = ray * (0.5 + 19.5 * g.uniform());
                 let (_, jac) = cam.project_with_jacobian(&pc).expect("proj");
-                let blocks = pixel_covariance_blocks(
-                    &pc,
-                    &jac,
-                    &cov.cov.fixed_view::<3, 3>(0, 0).into_owned(),
-                    &cov.cov.fixed_view::<3, 3>(0, 3).into_owned(),
-                    &cov.cov.fixed_view::<3, 3>(3, 3).into_owned(),
-                    mode.keypoint_sigma_px().powi(2),
-                );
+                let blocks =
+                    pixel_covariance_blocks(&pc, &jac, &cov, mode.keypoint_sigma_px().powi(2));
                 let fast = rule.pixel_covariance(&pc, &jac);
                 assert!(
                     (fast - blocks).norm() <= 1e-9 * blocks.norm(),
