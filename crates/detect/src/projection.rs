@@ -291,7 +291,35 @@ impl RadiusRule {
     /// `mode.radius_px(|| pixel covariance)`, computed in full.
     #[inline]
     fn full_radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
+        if let Some(lanes) = self.lanes() {
+            let [r] = lanes.radii::<1>(&[lane_input(pc, jac)]);
+            return r;
+        }
         self.mode.radius_px(|| self.pixel_covariance(pc, jac))
+    }
+
+    /// The radius rule as [`CholeskyLanes`], when it is a covariance rule with a Cholesky
+    /// factor (the common case); `None` otherwise.
+    #[inline]
+    fn lanes(&self) -> Option<CholeskyLanes<'_>> {
+        match (&self.factor, self.mode) {
+            (
+                CovFactor::Cholesky(l),
+                RadiusMode::FromCovariance {
+                    sigma_factor,
+                    min_radius_px,
+                    max_radius_px,
+                    ..
+                },
+            ) => Some(CholeskyLanes {
+                l,
+                kp_var: self.kp_var,
+                sigma_factor,
+                min_radius_px,
+                max_radius_px,
+            }),
+            _ => None,
+        }
     }
 
     /// Same value as `mode.radius_px(|| pixel covariance)`.
@@ -336,6 +364,199 @@ impl<'a> RadiusStream<'a> {
             }
         }
         self.rule.full_radius_px(pc, jac)
+    }
+}
+
+/// A point's camera-frame position and the rows of its projection Jacobian, as the lane code
+/// reads them.
+type LaneInput = ([f64; 3], [f64; 6]);
+
+#[inline(always)]
+fn lane_input(pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> LaneInput {
+    (
+        [pc.x, pc.y, pc.z],
+        [
+            jac[(0, 0)],
+            jac[(0, 1)],
+            jac[(0, 2)],
+            jac[(1, 0)],
+            jac[(1, 1)],
+            jac[(1, 2)],
+        ],
+    )
+}
+
+/// The full radius computation for a Cholesky-factored covariance, written for `N` points at
+/// once ("lanes"): every lane performs exactly the operations of
+/// `mode.radius_px(|| RadiusRule::pixel_covariance(..))` in the same order (the rows `b_a`,
+/// `w_a = Lᵀ b_a` summed from `i = k` up, the three dot products summed over `k`, the 2x2
+/// eigenvalue, the square root, the clamp), so any `N` gives the same bits as the scalar
+/// path; with `N = 4` inside an AVX2 function the compiler turns the lane loops into 4-wide
+/// vector instructions (IEEE multiply, add, divide and square root, never fused).
+struct CholeskyLanes<'a> {
+    l: &'a [[f64; 6]; 6],
+    kp_var: f64,
+    sigma_factor: f64,
+    min_radius_px: f64,
+    max_radius_px: f64,
+}
+
+impl CholeskyLanes<'_> {
+    #[inline(always)]
+    fn radii<const N: usize>(&self, input: &[LaneInput; N]) -> [f32; N] {
+        let mut b0 = [[0.0f64; N]; 6];
+        let mut b1 = [[0.0f64; N]; 6];
+        for (n, (p, j)) in input.iter().enumerate() {
+            for (a, b) in [(0usize, &mut b0), (3, &mut b1)] {
+                let (jx, jy, jz) = (j[a], j[a + 1], j[a + 2]);
+                b[0][n] = jx;
+                b[1][n] = jy;
+                b[2][n] = jz;
+                b[3][n] = p[1] * jz - p[2] * jy;
+                b[4][n] = p[2] * jx - p[0] * jz;
+                b[5][n] = p[0] * jy - p[1] * jx;
+            }
+        }
+        let mut c00 = [0.0f64; N];
+        let mut c01 = [0.0f64; N];
+        let mut c11 = [0.0f64; N];
+        for k in 0..6 {
+            let mut w0 = [0.0f64; N];
+            let mut w1 = [0.0f64; N];
+            for i in k..6 {
+                let lik = self.l[i][k];
+                for n in 0..N {
+                    w0[n] += lik * b0[i][n];
+                    w1[n] += lik * b1[i][n];
+                }
+            }
+            for n in 0..N {
+                c00[n] += w0[n] * w0[n];
+                c01[n] += w0[n] * w1[n];
+                c11[n] += w1[n] * w1[n];
+            }
+        }
+        let mut out = [0.0f32; N];
+        for n in 0..N {
+            // `Matrix2::new(c00 + σ², c01, c01, c11 + σ²)`, then `largest_eigenvalue_sym2`,
+            // then `RadiusMode::radius_px`.
+            let a = c00[n] + self.kp_var;
+            let d = c11[n] + self.kp_var;
+            let b = 0.5 * (c01[n] + c01[n]);
+            let half_tr = 0.5 * (a + d);
+            let half_diff = 0.5 * (a - d);
+            let lambda = half_tr + (half_diff * half_diff + b * b).sqrt();
+            let lambda = if lambda.is_nan() {
+                lambda
+            } else {
+                lambda.max(0.0)
+            };
+            let r = self.sigma_factor * lambda.sqrt();
+            let r = if r.is_finite() { r } else { self.max_radius_px };
+            out[n] = r.clamp(self.min_radius_px, self.max_radius_px) as f32;
+        }
+        out
+    }
+
+    /// [`CholeskyLanes::radii`] over `input`, four at a time, into `out` (same length).
+    #[inline(always)]
+    fn radii_into(&self, input: &[LaneInput], out: &mut [f32]) {
+        let mut chunks = input.chunks_exact(4);
+        let mut outs = out.chunks_exact_mut(4);
+        for (c, o) in (&mut chunks).zip(&mut outs) {
+            if let Ok(c) = <&[LaneInput; 4]>::try_from(c) {
+                o.copy_from_slice(&self.radii::<4>(c));
+            }
+        }
+        for (c, o) in chunks.remainder().iter().zip(outs.into_remainder()) {
+            let [r] = self.radii::<1>(&[*c]);
+            *o = r;
+        }
+    }
+
+    /// [`CholeskyLanes::radii_into`] compiled for AVX2.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    #[target_feature(enable = "avx2")]
+    unsafe fn radii_into_avx2(&self, input: &[LaneInput], out: &mut [f32]) {
+        self.radii_into(input, out);
+    }
+
+    /// [`CholeskyLanes::radii_into`] with the widest vectors this CPU has.
+    #[allow(unsafe_code)]
+    fn radii_into_best(&self, input: &[LaneInput], out: &mut [f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if crate::distance::Kernel::best_available() == crate::distance::Kernel::Avx2 {
+            // SAFETY: AVX2 support was verified at run time by `best_available`.
+            unsafe { self.radii_into_avx2(input, out) };
+            return;
+        }
+        self.radii_into(input, out);
+    }
+}
+
+/// Points of a projection pass waiting for their radius. Once the [`RadiusStream`] has given up
+/// the floor shortcut (the first pass, after 256 points), the radii of a Cholesky rule are
+/// computed [`RADIUS_BATCH`] at a time by [`CholeskyLanes`] (4-wide on AVX2); until then, and
+/// for other rules, point by point through the stream. Same radii in every case.
+struct RadiusBatch {
+    pending: Vec<LaneInput>,
+    radii: Vec<f32>,
+}
+
+/// Points per [`RadiusBatch`] (performance only).
+const RADIUS_BATCH: usize = 64;
+
+impl RadiusBatch {
+    fn new() -> RadiusBatch {
+        RadiusBatch {
+            pending: Vec::with_capacity(RADIUS_BATCH),
+            radii: Vec::with_capacity(RADIUS_BATCH),
+        }
+    }
+
+    /// Gives the last point of `points` (camera-frame position `pc`, Jacobian `jac`) its
+    /// radius, now or at the next flush.
+    #[inline]
+    fn push(
+        &mut self,
+        stream: &mut RadiusStream<'_>,
+        points: &mut [ProjectedPoint],
+        pc: &Vector3<f64>,
+        jac: &Matrix2x3<f64>,
+    ) {
+        if stream.try_floor || stream.rule.lanes().is_none() {
+            if let Some(p) = points.last_mut() {
+                p.radius_px = stream.radius_px(pc, jac);
+            }
+            return;
+        }
+        self.pending.push(lane_input(pc, jac));
+        if self.pending.len() == RADIUS_BATCH {
+            self.flush(stream, points);
+        }
+    }
+
+    /// Fills in the radii of the queued points, the last `pending.len()` of `points`.
+    fn flush(&mut self, stream: &RadiusStream<'_>, points: &mut [ProjectedPoint]) {
+        if self.pending.is_empty() {
+            return;
+        }
+        if let Some(lanes) = stream.rule.lanes() {
+            self.radii.clear();
+            self.radii.resize(self.pending.len(), 0.0);
+            lanes.radii_into_best(&self.pending, &mut self.radii);
+            let start = points.len().saturating_sub(self.pending.len());
+            if let Some(tail) = points.get_mut(start..) {
+                for (p, &r) in tail.iter_mut().zip(&self.radii) {
+                    p.radius_px = r;
+                }
+            }
+        }
+        self.pending.clear();
     }
 }
 
@@ -661,6 +882,7 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
     );
     let radius_rule = RadiusRule::new(&cfg.radius, cov);
     let mut radii = RadiusStream::new(&radius_rule);
+    let mut batch = RadiusBatch::new();
     // `cos(slack)` and `sin(slack)` once, not per point.
     let (cos_slack, sin_slack) = (slack.cos(), slack.sin());
     let mut out = Projection::default();
@@ -711,15 +933,16 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
                 out.stats.outside_image += 1;
                 continue;
             }
-            let radius_px = radii.radius_px(&pc, &jac);
             out.points.push(ProjectedPoint {
                 map_index: i,
                 pixel_px: [px.x as f32, px.y as f32],
                 depth_m: pc.z as f32,
-                radius_px,
+                radius_px: 0.0,
             });
+            batch.push(&mut radii, &mut out.points, &pc, &jac);
         }
     }
+    batch.flush(&radii, &mut out.points);
     out.stats.projected = out.points.len() as u32;
     Ok(out)
 }
@@ -745,6 +968,7 @@ pub fn reproject<D: AsRef<[u8]>>(
     let m = cfg.margin_px;
     let radius_rule = RadiusRule::new(&cfg.radius, cov);
     let mut radii = RadiusStream::new(&radius_rule);
+    let mut batch = RadiusBatch::new();
     let mut out = Projection {
         points: Vec::with_capacity(previous.points.len()),
         stats: ProjectionStats {
@@ -774,14 +998,15 @@ pub fn reproject<D: AsRef<[u8]>>(
             out.stats.outside_image += 1;
             continue;
         }
-        let radius_px = radii.radius_px(&pc, &jac);
         out.points.push(ProjectedPoint {
             map_index: prev.map_index,
             pixel_px: [px.x as f32, px.y as f32],
             depth_m: pc.z as f32,
-            radius_px,
+            radius_px: 0.0,
         });
+        batch.push(&mut radii, &mut out.points, &pc, &jac);
     }
+    batch.flush(&radii, &mut out.points);
     out.stats.projected = out.points.len() as u32;
     Ok(out)
 }
@@ -885,6 +1110,75 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn batched_and_vector_radii_equal_the_point_by_point_stream() {
+        // Through `RadiusBatch` (as the projection loops use it) and through the lane code
+        // directly, for covariances that are positive definite (lanes), singular (no
+        // Cholesky factor: point by point) and small enough that the floor shortcut stays on.
+        let cam = fixture_camera();
+        let mut g = Gauss(23);
+        let mut lane_rules = 0;
+        for trial in 0..12 {
+            let scale = [3e-3, 1e-2, 3e-4][trial % 3];
+            let a = Matrix6::from_fn(|_, _| g.normal() * scale);
+            let mut cov = a * a.transpose();
+            if trial % 4 == 3 {
+                cov.fixed_view_mut::<3, 3>(3, 3).fill(0.0);
+                cov.fixed_view_mut::<3, 3>(0, 3).fill(0.0);
+                cov.fixed_view_mut::<3, 3>(3, 0).fill(0.0);
+            }
+            let cov = PoseCovariance { cov };
+            let mode = DEFAULT_RADIUS;
+            let rule = RadiusRule::new(&mode, &cov);
+            lane_rules += usize::from(rule.lanes().is_some());
+            let inputs: Vec<(Vector3<f64>, Matrix2x3<f64>)> = (0..1001)
+                .map(|_| {
+                    let ray = cam
+                        .unproject(&Vector2::new(g.uniform() * 1280.0, g.uniform() * 720.0))
+                        .expect("ray");
+                    let pc = ray * (0.5 + 19.5 * g.uniform());
+                    let (_, jac) = cam.project_with_jacobian(&pc).expect("proj");
+                    (pc, jac)
+                })
+                .collect();
+            let mut want_stream = RadiusStream::new(&rule);
+            let want: Vec<f32> = inputs
+                .iter()
+                .map(|(pc, jac)| want_stream.radius_px(pc, jac))
+                .collect();
+            let mut stream = RadiusStream::new(&rule);
+            let mut batch = RadiusBatch::new();
+            let mut points = Vec::new();
+            for (pc, jac) in &inputs {
+                points.push(ProjectedPoint {
+                    map_index: points.len() as u32,
+                    pixel_px: [0.0, 0.0],
+                    depth_m: pc.z as f32,
+                    radius_px: f32::NAN,
+                });
+                batch.push(&mut stream, &mut points, pc, jac);
+            }
+            batch.flush(&stream, &mut points);
+            for (k, (p, w)) in points.iter().zip(&want).enumerate() {
+                assert_eq!(p.radius_px.to_bits(), w.to_bits(), "trial {trial}, point {k}");
+            }
+            if let Some(lanes) = rule.lanes() {
+                let lane_in: Vec<LaneInput> =
+                    inputs.iter().map(|(pc, jac)| lane_input(pc, jac)).collect();
+                let mut plain = vec![0.0f32; lane_in.len()];
+                let mut best = vec![0.0f32; lane_in.len()];
+                lanes.radii_into(&lane_in, &mut plain);
+                lanes.radii_into_best(&lane_in, &mut best);
+                for (k, (pc, jac)) in inputs.iter().enumerate() {
+                    let one = rule.mode.radius_px(|| rule.pixel_covariance(pc, jac));
+                    assert_eq!(plain[k].to_bits(), one.to_bits(), "trial {trial}, point {k}");
+                    assert_eq!(best[k].to_bits(), one.to_bits(), "trial {trial}, point {k}");
+                }
+            }
+        }
+        assert!((6..12).contains(&lane_rules), "{lane_rules} lane rules");
     }
 
     #[test]
