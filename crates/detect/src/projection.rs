@@ -279,6 +279,33 @@ impl RadiusRule {
         Matrix2::new(c00 + self.kp_var, c01, c01, c11 + self.kp_var)
     }
 
+    /// [`RadiusRule::floor_radius_px`] (the same answer), trying first a bound without a
+    /// square root: `|p| <= (|p|² + s²) / (2 s)` for any `s > 0` (equality at `s = |p|`),
+    /// here with `s` the previous point's `|p|` (neighbouring points have similar depths) and a
+    /// relative 1e-12 added for rounding. Every operation of the bound is monotone in `|p|`
+    /// (all its coefficients are >= 0), so if the larger bound passes the test, the exact one
+    /// does too; otherwise the exact test decides, and its `|p|` becomes the next guess.
+    #[inline]
+    fn floor_radius_px_near(
+        &self,
+        pc: &Vector3<f64>,
+        jac: &Matrix2x3<f64>,
+        guess: &mut Option<(f64, f64)>,
+    ) -> Option<f32> {
+        let (a, b, c, t, floor) = self.floor?;
+        let p2 = pc.norm_squared();
+        if let Some((s2, inv_2s)) = *guess {
+            let norm_up = (p2 + s2) * inv_2s * (1.0 + 1e-12);
+            let bound = jac.norm_squared() * (a + 2.0 * b * norm_up + c * p2) + self.kp_var;
+            if bound * (1.0 + 1e-6) < t {
+                return Some(floor);
+            }
+        }
+        let norm = p2.sqrt();
+        *guess = (norm > 0.0 && norm.is_finite()).then(|| (p2, 0.5 / norm));
+        self.floor_radius_px(pc, jac)
+    }
+
     /// The floor, if the bound proves that the radius is at it.
     #[inline]
     fn floor_radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> Option<f32> {
@@ -339,6 +366,9 @@ struct RadiusStream<'a> {
     try_floor: bool,
     tried: u32,
     hits: u32,
+    /// `(s², 1 / (2 s))` for the sqrt-free test of [`RadiusRule::floor_radius_px_near`]: `s`
+    /// is the last `|p|` computed exactly (none yet: `None`).
+    norm_guess: Option<(f64, f64)>,
 }
 
 impl<'a> RadiusStream<'a> {
@@ -348,6 +378,7 @@ impl<'a> RadiusStream<'a> {
             try_floor: rule.floor.is_some(),
             tried: 0,
             hits: 0,
+            norm_guess: None,
         }
     }
 
@@ -355,7 +386,10 @@ impl<'a> RadiusStream<'a> {
     fn radius_px(&mut self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
         if self.try_floor {
             self.tried += 1;
-            if let Some(r) = self.rule.floor_radius_px(pc, jac) {
+            if let Some(r) = self
+                .rule
+                .floor_radius_px_near(pc, jac, &mut self.norm_guess)
+            {
                 self.hits += 1;
                 return r;
             }
