@@ -594,6 +594,124 @@ impl RadiusBatch {
     }
 }
 
+/// Points of a projection pass that passed the depth (and visibility) tests, waiting for the
+/// lens model: projected four at a time by `Camera::project_with_jacobian_lanes` (compiled for
+/// AVX2 when the CPU has it; the same bits as the scalar function), then tested against the
+/// image bounds and appended, in their order, to the projection and the [`RadiusBatch`].
+struct LensBatch<'c> {
+    camera: &'c Camera,
+    /// `[-m, w + m] x [-m, h + m]`, pixels.
+    bounds: [f64; 4],
+    map_index: [u32; 4],
+    pc: [Vector3<f64>; 4],
+    len: usize,
+    avx2: bool,
+}
+
+impl<'c> LensBatch<'c> {
+    fn new(camera: &'c Camera, margin_px: f64) -> LensBatch<'c> {
+        let (w, h) = (f64::from(camera.width_px()), f64::from(camera.height_px()));
+        LensBatch {
+            camera,
+            bounds: [-margin_px, w + margin_px, -margin_px, h + margin_px],
+            map_index: [0; 4],
+            pc: [Vector3::zeros(); 4],
+            len: 0,
+            avx2: crate::distance::Kernel::best_available() == crate::distance::Kernel::Avx2,
+        }
+    }
+
+    /// Queues map point `map_index` at camera-frame position `pc`.
+    #[inline]
+    fn push(
+        &mut self,
+        map_index: u32,
+        pc: Vector3<f64>,
+        out: &mut Projection,
+        radii: &mut RadiusStream<'_>,
+        batch: &mut RadiusBatch,
+    ) {
+        if let (Some(i), Some(p)) = (self.map_index.get_mut(self.len), self.pc.get_mut(self.len)) {
+            *i = map_index;
+            *p = pc;
+            self.len += 1;
+        }
+        if self.len == 4 {
+            self.flush(out, radii, batch);
+        }
+    }
+
+    /// Projects the queued points and appends those inside the image (with margin).
+    #[allow(unsafe_code)]
+    fn flush(
+        &mut self,
+        out: &mut Projection,
+        radii: &mut RadiusStream<'_>,
+        batch: &mut RadiusBatch,
+    ) {
+        let projected: [Option<(Vector2<f64>, Matrix2x3<f64>)>; 4] = if self.len == 4 {
+            #[cfg(target_arch = "x86_64")]
+            {
+                if self.avx2 {
+                    // SAFETY: AVX2 support was verified at run time (`Kernel::best_available`).
+                    unsafe { project4_avx2(self.camera, &self.pc) }
+                } else {
+                    self.camera.project_with_jacobian_lanes(&self.pc)
+                }
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            {
+                self.camera.project_with_jacobian_lanes(&self.pc)
+            }
+        } else {
+            std::array::from_fn(|n| {
+                (n < self.len)
+                    .then(|| self.camera.project_with_jacobian(&self.pc[n]))
+                    .flatten()
+            })
+        };
+        let [x_lo, x_hi, y_lo, y_hi] = self.bounds;
+        for ((&map_index, pc), r) in self
+            .map_index
+            .iter()
+            .zip(&self.pc)
+            .zip(projected)
+            .take(self.len)
+        {
+            let Some((px, jac)) = r else {
+                out.stats.outside_image += 1;
+                continue;
+            };
+            if !(px.x >= x_lo && px.x <= x_hi && px.y >= y_lo && px.y <= y_hi) {
+                out.stats.outside_image += 1;
+                continue;
+            }
+            out.points.push(ProjectedPoint {
+                map_index,
+                pixel_px: [px.x as f32, px.y as f32],
+                depth_m: pc.z as f32,
+                radius_px: 0.0,
+            });
+            batch.push(radii, &mut out.points, pc, &jac);
+        }
+        self.len = 0;
+    }
+}
+
+/// `Camera::project_with_jacobian_lanes` of four points, compiled for AVX2.
+///
+/// # Safety
+/// The CPU must support AVX2.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+#[target_feature(enable = "avx2")]
+unsafe fn project4_avx2(
+    camera: &Camera,
+    pc: &[Vector3<f64>; 4],
+) -> [Option<(Vector2<f64>, Matrix2x3<f64>)>; 4] {
+    camera.project_with_jacobian_lanes(pc)
+}
+
 /// Largest eigenvalue of a symmetric 2x2 matrix (clamped at 0; NaN for NaN input).
 pub fn largest_eigenvalue_sym2(m: &Matrix2<f64>) -> f64 {
     let a = m[(0, 0)];
@@ -907,8 +1025,6 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
     let r = r.matrix();
     let t = cam_from_world.translation;
     let center = cam_from_world.center_in_a();
-    let (w, h) = (f64::from(camera.width_px()), f64::from(camera.height_px()));
-    let m = cfg.margin_px;
     let slack = cfg.view_angle_slack_rad;
     let (dmin_scale, dmax_scale) = (
         1.0 / (1.0 + cfg.distance_slack_ratio),
@@ -917,6 +1033,7 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
     let radius_rule = RadiusRule::new(&cfg.radius, cov);
     let mut radii = RadiusStream::new(&radius_rule);
     let mut batch = RadiusBatch::new();
+    let mut lenses = LensBatch::new(camera, cfg.margin_px);
     // `cos(slack)` and `sin(slack)` once, not per point.
     let (cos_slack, sin_slack) = (slack.cos(), slack.sin());
     let mut out = Projection::default();
@@ -959,23 +1076,10 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
                     continue;
                 }
             }
-            let Some((px, jac)) = camera.project_with_jacobian(&pc) else {
-                out.stats.outside_image += 1;
-                continue;
-            };
-            if !(px.x >= -m && px.x <= w + m && px.y >= -m && px.y <= h + m) {
-                out.stats.outside_image += 1;
-                continue;
-            }
-            out.points.push(ProjectedPoint {
-                map_index: i,
-                pixel_px: [px.x as f32, px.y as f32],
-                depth_m: pc.z as f32,
-                radius_px: 0.0,
-            });
-            batch.push(&mut radii, &mut out.points, &pc, &jac);
+            lenses.push(i, pc, &mut out, &mut radii, &mut batch);
         }
     }
+    lenses.flush(&mut out, &mut radii, &mut batch);
     batch.flush(&radii, &mut out.points);
     out.stats.projected = out.points.len() as u32;
     Ok(out)
@@ -998,11 +1102,10 @@ pub fn reproject<D: AsRef<[u8]>>(
     let r = cam_from_world.rotation_matrix();
     let r = r.matrix();
     let t = cam_from_world.translation;
-    let (w, h) = (f64::from(camera.width_px()), f64::from(camera.height_px()));
-    let m = cfg.margin_px;
     let radius_rule = RadiusRule::new(&cfg.radius, cov);
     let mut radii = RadiusStream::new(&radius_rule);
     let mut batch = RadiusBatch::new();
+    let mut lenses = LensBatch::new(camera, cfg.margin_px);
     let mut out = Projection {
         points: Vec::with_capacity(previous.points.len()),
         stats: ProjectionStats {
@@ -1024,22 +1127,9 @@ pub fn reproject<D: AsRef<[u8]>>(
             out.stats.depth_rejected += 1;
             continue;
         }
-        let Some((px, jac)) = camera.project_with_jacobian(&pc) else {
-            out.stats.outside_image += 1;
-            continue;
-        };
-        if !(px.x >= -m && px.x <= w + m && px.y >= -m && px.y <= h + m) {
-            out.stats.outside_image += 1;
-            continue;
-        }
-        out.points.push(ProjectedPoint {
-            map_index: prev.map_index,
-            pixel_px: [px.x as f32, px.y as f32],
-            depth_m: pc.z as f32,
-            radius_px: 0.0,
-        });
-        batch.push(&mut radii, &mut out.points, &pc, &jac);
+        lenses.push(prev.map_index, pc, &mut out, &mut radii, &mut batch);
     }
+    lenses.flush(&mut out, &mut radii, &mut batch);
     batch.flush(&radii, &mut out.points);
     out.stats.projected = out.points.len() as u32;
     Ok(out)
@@ -1196,7 +1286,11 @@ mod tests {
             }
             batch.flush(&stream, &mut points);
             for (k, (p, w)) in points.iter().zip(&want).enumerate() {
-                assert_eq!(p.radius_px.to_bits(), w.to_bits(), "trial {trial}, point {k}");
+                assert_eq!(
+                    p.radius_px.to_bits(),
+                    w.to_bits(),
+                    "trial {trial}, point {k}"
+                );
             }
             if let Some(lanes) = rule.lanes() {
                 let lane_in: Vec<LaneInput> =
@@ -1207,7 +1301,11 @@ mod tests {
                 lanes.radii_into_best(&lane_in, &mut best);
                 for (k, (pc, jac)) in inputs.iter().enumerate() {
                     let one = rule.mode.radius_px(|| rule.pixel_covariance(pc, jac));
-                    assert_eq!(plain[k].to_bits(), one.to_bits(), "trial {trial}, point {k}");
+                    assert_eq!(
+                        plain[k].to_bits(),
+                        one.to_bits(),
+                        "trial {trial}, point {k}"
+                    );
                     assert_eq!(best[k].to_bits(), one.to_bits(), "trial {trial}, point {k}");
                 }
             }

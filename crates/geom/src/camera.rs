@@ -479,6 +479,78 @@ impl Camera {
         (px.iter().chain(jac.iter()).all(|c| c.is_finite())).then_some((px, jac))
     }
 
+    /// [`Camera::project_with_jacobian`] of `N` points at once, each lane with exactly the
+    /// operations of the scalar function in the same order (so the same bits), written as
+    /// loops over the lanes that the compiler can turn into vector instructions (call it from
+    /// a function compiled with wider vectors, e.g. AVX2, to get them). The lane form covers
+    /// the non-rational Brown lenses (`SIMPLE_RADIAL`, `RADIAL`, `OPENCV`); for any other lens
+    /// each lane calls the scalar function.
+    #[inline(always)]
+    pub fn project_with_jacobian_lanes<const N: usize>(
+        &self,
+        points_in_cam: &[Vector3<f64>; N],
+    ) -> [Option<(Vector2<f64>, Matrix2x3<f64>)>; N] {
+        let Lens::Brown {
+            ref k,
+            p1,
+            p2,
+            rational: false,
+        } = self.lens
+        else {
+            return std::array::from_fn(|n| self.project_with_jacobian(&points_in_cam[n]));
+        };
+        let (k1, k2) = (k[0], k[1]);
+        let mut ok = [false; N];
+        let (mut u, mut v) = ([0.0f64; N], [0.0f64; N]);
+        for n in 0..N {
+            let p = &points_in_cam[n];
+            // `normalize`.
+            let finite = p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.z > 0.0;
+            u[n] = p.x / p.z;
+            v[n] = p.y / p.z;
+            let r2 = u[n] * u[n] + v[n] * v[n];
+            ok[n] = finite && r2.is_finite() && r2 <= self.max_radius * self.max_radius;
+        }
+        let mut px = [[0.0f64; N]; 2];
+        let mut jac = [[0.0f64; N]; 6];
+        for n in 0..N {
+            let (u, v) = (u[n], v[n]);
+            // `distort::<true>` for a non-rational Brown lens (`brown_radial`, `brown_apply`).
+            let r2 = u * u + v * v;
+            let (s, ds) = (1.0 + k1 * r2 + k2 * r2 * r2, k1 + 2.0 * k2 * r2);
+            let u2 = u * u;
+            let v2 = v * v;
+            let uv = u * v;
+            let radial = s - 1.0;
+            let ud = u + (u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2));
+            let vd = v + (v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2));
+            let j00 = s + 2.0 * u2 * ds + 2.0 * p1 * v + 6.0 * p2 * u;
+            let j01 = 2.0 * uv * ds + 2.0 * p1 * u + 2.0 * p2 * v;
+            let j10 = 2.0 * uv * ds + 2.0 * p2 * v + 2.0 * p1 * u;
+            let j11 = s + 2.0 * v2 * ds + 2.0 * p2 * u + 6.0 * p1 * v;
+            // `project_with_jacobian`.
+            px[0][n] = self.fx * ud + self.cx;
+            px[1][n] = self.fy * vd + self.cy;
+            let inv_z = 1.0 / points_in_cam[n].z;
+            let (a, b) = (self.fx * inv_z, self.fy * inv_z);
+            jac[0][n] = a * j00;
+            jac[1][n] = a * j01;
+            jac[2][n] = -a * (j00 * u + j01 * v);
+            jac[3][n] = b * j10;
+            jac[4][n] = b * j11;
+            jac[5][n] = -b * (j10 * u + j11 * v);
+        }
+        std::array::from_fn(|n| {
+            let p = Vector2::new(px[0][n], px[1][n]);
+            #[rustfmt::skip]
+            let j = Matrix2x3::new(
+                jac[0][n], jac[1][n], jac[2][n],
+                jac[3][n], jac[4][n], jac[5][n],
+            );
+            (ok[n] && p.iter().chain(j.iter()).all(|c| c.is_finite())).then_some((p, j))
+        })
+    }
+
     /// Pixel (COLMAP convention) to the ray in the camera frame with `z = 1` (iterative
     /// undistortion). `None` for non-finite input, a pixel whose distortion cannot be inverted
     /// within [`Camera::max_normalized_radius`] (or, for fisheye models, at or beyond 90 degrees
@@ -1034,6 +1106,68 @@ mod tests {
         assert!(CameraModel::from_colmap_id(11).is_err());
         assert!(CameraModel::from_colmap_id(-1).is_err());
         assert!(CameraModel::from_name("simple_radial").is_err());
+    }
+
+    #[test]
+    fn lane_projection_equals_the_scalar_one_bit_for_bit() {
+        use CameraModel::*;
+        let cameras = [
+            Camera::new(SimpleRadial, 1280, 720, vec![1000.0, 641.3, 359.7, -0.05]),
+            Camera::new(Radial, 1280, 720, vec![900.0, 640.0, 360.0, 0.02, -0.01]),
+            Camera::new(
+                OpenCv,
+                1280,
+                720,
+                vec![900.0, 910.0, 640.0, 360.0, -0.1, 0.03, 1e-3, -2e-3],
+            ),
+            // Not a lane lens: the lanes call the scalar function.
+            Camera::new(
+                OpenCvFisheye,
+                1280,
+                720,
+                vec![500.0, 500.0, 640.0, 360.0, 0.01, 0.0, 0.0, 0.0],
+            ),
+        ];
+        let mut s = 0x1234_5678_u64;
+        let mut rnd = move || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let bits = |r: &Option<(Vector2<f64>, Matrix2x3<f64>)>| {
+            r.map(|(p, j)| {
+                p.iter()
+                    .chain(j.iter())
+                    .map(|v| v.to_bits())
+                    .collect::<Vec<_>>()
+            })
+        };
+        for cam in cameras.iter().map(|c| c.as_ref().expect("valid camera")) {
+            let (mut some, mut none) = (0, 0);
+            for k in 0..2000 {
+                let pts: [Vector3<f64>; 4] = std::array::from_fn(|n| match (k * 4 + n) % 23 {
+                    0 => Vector3::new(0.1, 0.2, -1.0),
+                    1 => Vector3::new(f64::NAN, 0.0, 2.0),
+                    2 => Vector3::new(5.0, 4.0, 0.1), // far off-axis
+                    3 => Vector3::new(0.0, 0.0, 0.0),
+                    _ => Vector3::new(rnd() * 8.0 - 4.0, rnd() * 5.0 - 2.5, 0.5 + rnd() * 20.0),
+                });
+                let lanes = cam.project_with_jacobian_lanes(&pts);
+                let one: [_; 1] = cam.project_with_jacobian_lanes(&[pts[0]]);
+                assert_eq!(bits(&one[0]), bits(&lanes[0]));
+                for (p, got) in pts.iter().zip(&lanes) {
+                    let want = cam.project_with_jacobian(p);
+                    assert_eq!(bits(got), bits(&want), "{:?} {p:?}", cam.model());
+                    if want.is_some() {
+                        some += 1;
+                    } else {
+                        none += 1;
+                    }
+                }
+            }
+            assert!(some > 5000 && none > 1000, "{some} projected, {none} not");
+        }
     }
 
     #[test]
