@@ -13,7 +13,7 @@
 //!   circle of 3 σ_max with probability >= 98.9 %), floored by `min_radius_px`, clamped by
 //!   `max_radius_px`.
 
-use mapdelta_geom::camera::Camera;
+use mapdelta_geom::camera::{Camera, ProjectedLanes};
 use mapdelta_map::{Frustum, Map};
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Rotation3, Vector2, Vector3};
 
@@ -649,7 +649,9 @@ impl<'c> LensBatch<'c> {
         radii: &mut RadiusStream<'_>,
         batch: &mut RadiusBatch,
     ) {
-        let projected: [Option<(Vector2<f64>, Matrix2x3<f64>)>; 4] = if self.len == 4 {
+        // With fewer than four queued (the end of a pass), the other lanes hold earlier
+        // points; they are projected again and not read.
+        let projected = {
             #[cfg(target_arch = "x86_64")]
             {
                 if self.avx2 {
@@ -663,22 +665,16 @@ impl<'c> LensBatch<'c> {
             {
                 self.camera.project_with_jacobian_lanes(&self.pc)
             }
-        } else {
-            std::array::from_fn(|n| {
-                (n < self.len)
-                    .then(|| self.camera.project_with_jacobian(&self.pc[n]))
-                    .flatten()
-            })
         };
         let [x_lo, x_hi, y_lo, y_hi] = self.bounds;
-        for ((&map_index, pc), r) in self
+        for (n, (&map_index, pc)) in self
             .map_index
             .iter()
             .zip(&self.pc)
-            .zip(projected)
+            .enumerate()
             .take(self.len)
         {
-            let Some((px, jac)) = r else {
+            let Some((px, jac)) = projected.lane(n) else {
                 out.stats.outside_image += 1;
                 continue;
             };
@@ -705,10 +701,7 @@ impl<'c> LensBatch<'c> {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 #[target_feature(enable = "avx2")]
-unsafe fn project4_avx2(
-    camera: &Camera,
-    pc: &[Vector3<f64>; 4],
-) -> [Option<(Vector2<f64>, Matrix2x3<f64>)>; 4] {
+unsafe fn project4_avx2(camera: &Camera, pc: &[Vector3<f64>; 4]) -> ProjectedLanes<4> {
     camera.project_with_jacobian_lanes(pc)
 }
 

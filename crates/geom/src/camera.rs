@@ -284,6 +284,40 @@ pub struct CameraSpec {
     pub params: Vec<f64>,
 }
 
+/// [`Camera::project_with_jacobian_lanes`] of `N` points, lane by lane (structure of arrays).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ProjectedLanes<const N: usize> {
+    /// Whether lane `n` projects (the scalar function returns `Some`).
+    pub valid: [bool; N],
+    /// Pixel x and y per lane (meaningless where not valid).
+    pub pixel: [[f64; N]; 2],
+    /// Jacobian entries per lane, row-major: `d(x, y)/d(X, Y, Z)` as
+    /// `[dx/dX, dx/dY, dx/dZ, dy/dX, dy/dY, dy/dZ]`.
+    pub jacobian: [[f64; N]; 6],
+}
+
+impl<const N: usize> ProjectedLanes<N> {
+    /// Lane `n` as [`Camera::project_with_jacobian`] returns it (`None` if not valid or out of
+    /// range).
+    #[inline]
+    pub fn lane(&self, n: usize) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
+        if !self.valid.get(n).copied().unwrap_or(false) {
+            return None;
+        }
+        let j = |r: usize| self.jacobian.get(r).and_then(|row| row.get(n)).copied();
+        let px = Vector2::new(
+            self.pixel[0].get(n).copied()?,
+            self.pixel[1].get(n).copied()?,
+        );
+        #[rustfmt::skip]
+        let jac = Matrix2x3::new(
+            j(0)?, j(1)?, j(2)?,
+            j(3)?, j(4)?, j(5)?,
+        );
+        Some((px, jac))
+    }
+}
+
 /// A validated COLMAP camera: model, image size and parameters.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "CameraSpec", into = "CameraSpec")]
@@ -484,12 +518,18 @@ impl Camera {
     /// loops over the lanes that the compiler can turn into vector instructions (call it from
     /// a function compiled with wider vectors, e.g. AVX2, to get them). The lane form covers
     /// the non-rational Brown lenses (`SIMPLE_RADIAL`, `RADIAL`, `OPENCV`); for any other lens
-    /// each lane calls the scalar function.
+    /// each lane calls the scalar function. [`ProjectedLanes::lane`] gives lane `n` as the
+    /// scalar function's result.
     #[inline(always)]
     pub fn project_with_jacobian_lanes<const N: usize>(
         &self,
         points_in_cam: &[Vector3<f64>; N],
-    ) -> [Option<(Vector2<f64>, Matrix2x3<f64>)>; N] {
+    ) -> ProjectedLanes<N> {
+        let mut out = ProjectedLanes {
+            valid: [false; N],
+            pixel: [[0.0; N]; 2],
+            jacobian: [[0.0; N]; 6],
+        };
         let Lens::Brown {
             ref k,
             p1,
@@ -497,26 +537,31 @@ impl Camera {
             rational: false,
         } = self.lens
         else {
-            return std::array::from_fn(|n| self.project_with_jacobian(&points_in_cam[n]));
+            for (n, p) in points_in_cam.iter().enumerate() {
+                if let Some((px, j)) = self.project_with_jacobian(p) {
+                    out.valid[n] = true;
+                    out.pixel[0][n] = px.x;
+                    out.pixel[1][n] = px.y;
+                    for (r, row) in out.jacobian.chunks_exact_mut(3).enumerate() {
+                        for (c, v) in row.iter_mut().enumerate() {
+                            v[n] = j[(r, c)];
+                        }
+                    }
+                }
+            }
+            return out;
         };
         let (k1, k2) = (k[0], k[1]);
-        let mut ok = [false; N];
-        let (mut u, mut v) = ([0.0f64; N], [0.0f64; N]);
+        let max_r2 = self.max_radius * self.max_radius;
         for n in 0..N {
             let p = &points_in_cam[n];
             // `normalize`.
-            let finite = p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.z > 0.0;
-            u[n] = p.x / p.z;
-            v[n] = p.y / p.z;
-            let r2 = u[n] * u[n] + v[n] * v[n];
-            ok[n] = finite && r2.is_finite() && r2 <= self.max_radius * self.max_radius;
-        }
-        let mut px = [[0.0f64; N]; 2];
-        let mut jac = [[0.0f64; N]; 6];
-        for n in 0..N {
-            let (u, v) = (u[n], v[n]);
-            // `distort::<true>` for a non-rational Brown lens (`brown_radial`, `brown_apply`).
+            let in_domain = p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.z > 0.0;
+            let u = p.x / p.z;
+            let v = p.y / p.z;
             let r2 = u * u + v * v;
+            let in_domain = in_domain && r2.is_finite() && r2 <= max_r2;
+            // `distort::<true>` for a non-rational Brown lens (`brown_radial`, `brown_apply`).
             let (s, ds) = (1.0 + k1 * r2 + k2 * r2 * r2, k1 + 2.0 * k2 * r2);
             let u2 = u * u;
             let v2 = v * v;
@@ -529,26 +574,33 @@ impl Camera {
             let j10 = 2.0 * uv * ds + 2.0 * p2 * v + 2.0 * p1 * u;
             let j11 = s + 2.0 * v2 * ds + 2.0 * p2 * u + 6.0 * p1 * v;
             // `project_with_jacobian`.
-            px[0][n] = self.fx * ud + self.cx;
-            px[1][n] = self.fy * vd + self.cy;
-            let inv_z = 1.0 / points_in_cam[n].z;
+            let px = [self.fx * ud + self.cx, self.fy * vd + self.cy];
+            let inv_z = 1.0 / p.z;
             let (a, b) = (self.fx * inv_z, self.fy * inv_z);
-            jac[0][n] = a * j00;
-            jac[1][n] = a * j01;
-            jac[2][n] = -a * (j00 * u + j01 * v);
-            jac[3][n] = b * j10;
-            jac[4][n] = b * j11;
-            jac[5][n] = -b * (j10 * u + j11 * v);
+            let jac = [
+                a * j00,
+                a * j01,
+                -a * (j00 * u + j01 * v),
+                b * j10,
+                b * j11,
+                -b * (j10 * u + j11 * v),
+            ];
+            let finite = px[0].is_finite()
+                && px[1].is_finite()
+                && jac[0].is_finite()
+                && jac[1].is_finite()
+                && jac[2].is_finite()
+                && jac[3].is_finite()
+                && jac[4].is_finite()
+                && jac[5].is_finite();
+            out.valid[n] = in_domain && finite;
+            out.pixel[0][n] = px[0];
+            out.pixel[1][n] = px[1];
+            for (dst, v) in out.jacobian.iter_mut().zip(jac) {
+                dst[n] = v;
+            }
         }
-        std::array::from_fn(|n| {
-            let p = Vector2::new(px[0][n], px[1][n]);
-            #[rustfmt::skip]
-            let j = Matrix2x3::new(
-                jac[0][n], jac[1][n], jac[2][n],
-                jac[3][n], jac[4][n], jac[5][n],
-            );
-            (ok[n] && p.iter().chain(j.iter()).all(|c| c.is_finite())).then_some((p, j))
-        })
+        out
     }
 
     /// Pixel (COLMAP convention) to the ray in the camera frame with `z = 1` (iterative
@@ -1154,11 +1206,13 @@ mod tests {
                     _ => Vector3::new(rnd() * 8.0 - 4.0, rnd() * 5.0 - 2.5, 0.5 + rnd() * 20.0),
                 });
                 let lanes = cam.project_with_jacobian_lanes(&pts);
-                let one: [_; 1] = cam.project_with_jacobian_lanes(&[pts[0]]);
-                assert_eq!(bits(&one[0]), bits(&lanes[0]));
-                for (p, got) in pts.iter().zip(&lanes) {
+                let one = cam.project_with_jacobian_lanes(&[pts[0]]);
+                assert_eq!(bits(&one.lane(0)), bits(&lanes.lane(0)));
+                assert_eq!(lanes.lane(4), None);
+                for (n, p) in pts.iter().enumerate() {
                     let want = cam.project_with_jacobian(p);
-                    assert_eq!(bits(got), bits(&want), "{:?} {p:?}", cam.model());
+                    let got = lanes.lane(n);
+                    assert_eq!(bits(&got), bits(&want), "{:?} {p:?}", cam.model());
                     if want.is_some() {
                         some += 1;
                     } else {
