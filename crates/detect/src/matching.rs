@@ -39,7 +39,8 @@ pub struct MatchConfig {
     /// (second pass, ~4 px) most features would otherwise have one or two candidates and the
     /// test would lose its power. 0 disables it.
     pub ratio_radius_px: f32,
-    /// Grid cell size in pixels (> 0). Performance only: results do not depend on it.
+    /// Smallest grid cell size in pixels (>= 1); on sparse maps the cells grow to twice the
+    /// mean point spacing. Performance only: results do not depend on it.
     pub cell_size_px: f32,
     /// Search radii above this are clamped to it (guards the grid against absurd radii).
     pub max_radius_px: f32,
@@ -261,6 +262,9 @@ const GATHER_MIN_USES: f64 = 4.0;
 /// order (performance only).
 const FEATURE_PREFETCH_AHEAD: usize = 4;
 
+/// Point-grid cells are at least this many mean point spacings wide (performance only).
+const SPARSE_CELL_PER_SPACING: f32 = 2.0;
+
 /// Upper bound on grid cells (the cell size grows if the points spread over a larger area).
 const MAX_GRID_CELLS: f32 = 1_048_576.0;
 
@@ -374,6 +378,21 @@ impl PointExtent {
         self.count += 1;
     }
 
+    /// The point grid's cell size: at least `cell_size_px`, and at least twice the mean
+    /// spacing of the points (`2 sqrt(area / count)`, ~4 points per cell) so that on sparse
+    /// maps a feature's cell tests do not outnumber its circle tests (performance only: the
+    /// same cell size for both implementations).
+    fn cell_size(&self, cell_size_px: f32) -> f32 {
+        let [x_min, y_min, x_max, y_max] = self.bounds;
+        let area = f64::from((x_max - x_min).max(1.0)) * f64::from((y_max - y_min).max(1.0));
+        let spacing = (area / self.count.max(1) as f64).sqrt() as f32;
+        if spacing.is_finite() {
+            cell_size_px.max(SPARSE_CELL_PER_SPACING * spacing)
+        } else {
+            cell_size_px
+        }
+    }
+
     fn of(projected: &[ProjectedPoint], radii: &[f32], ratio_radius_px: f32) -> PointExtent {
         let mut ext = PointExtent::EMPTY;
         for (p, &r) in projected.iter().zip(radii) {
@@ -466,7 +485,7 @@ impl Grid {
         ratio_radius_px: f32,
     ) -> Grid {
         let ext = PointExtent::of(projected, radii, ratio_radius_px);
-        let mut grid = Grid::with_bounds(ext.bounds, ext.max_radius, cell_size_px);
+        let mut grid = Grid::with_bounds(ext.bounds, ext.max_radius, ext.cell_size(cell_size_px));
         if grid.cols == 0 {
             return grid;
         }
@@ -1056,7 +1075,7 @@ impl Matcher {
             ext.add(p, r, cfg.ratio_radius_px);
         }
         let mut grid = self.grid.take().unwrap_or_else(Grid::empty);
-        grid.set_geometry(ext.bounds, ext.max_radius, cfg.cell_size_px);
+        grid.set_geometry(ext.bounds, ext.max_radius, ext.cell_size(cfg.cell_size_px));
         self.fill_points(&mut grid, projected, cfg.ratio_radius_px);
         let mut stats = MatchStats {
             points_bucketed: self.points.len() as u32,
