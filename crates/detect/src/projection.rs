@@ -13,7 +13,7 @@
 //!   circle of 3 σ_max with probability >= 98.9 %), floored by `min_radius_px`, clamped by
 //!   `max_radius_px`.
 
-use mapdelta_geom::camera::{Camera, ProjectedLanes};
+use mapdelta_geom::camera::Camera;
 use mapdelta_map::{Frustum, Map};
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Rotation3, Vector2, Vector3};
 
@@ -605,6 +605,8 @@ struct LensBatch<'c> {
     map_index: [u32; 4],
     pc: [Vector3<f64>; 4],
     len: usize,
+    /// Whether the AVX2 copy runs (x86-64 only).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     avx2: bool,
 }
 
@@ -701,7 +703,10 @@ impl<'c> LensBatch<'c> {
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 #[target_feature(enable = "avx2")]
-unsafe fn project4_avx2(camera: &Camera, pc: &[Vector3<f64>; 4]) -> ProjectedLanes<4> {
+unsafe fn project4_avx2(
+    camera: &Camera,
+    pc: &[Vector3<f64>; 4],
+) -> mapdelta_geom::camera::ProjectedLanes<4> {
     camera.project_with_jacobian_lanes(pc)
 }
 
