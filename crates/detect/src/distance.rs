@@ -209,8 +209,8 @@ pub fn distances_sq_into(
 }
 
 /// [`distances_sq_into`] that also asks the CPU to load `descriptors[prefetch[k]]` (rows that
-/// will be needed soon), spreading those requests evenly over the distance loop: a burst of
-/// requests would overflow the core's outstanding-miss buffers and be dropped or stall.
+/// will be needed soon), spreading those requests evenly over the distance loop (issued as one
+/// burst, they stalled the loop in profiles: the core can only track so many misses at once).
 /// Performance only: the distances are the same.
 pub fn distances_sq_into_prefetching(
     query: &Descriptor,
