@@ -551,7 +551,6 @@ impl Camera {
             }
             return out;
         };
-        let (k1, k2) = (k[0], k[1]);
         let max_r2 = self.max_radius * self.max_radius;
         for n in 0..N {
             let p = &points_in_cam[n];
@@ -561,18 +560,11 @@ impl Camera {
             let v = p.y / p.z;
             let r2 = u * u + v * v;
             let in_domain = in_domain && r2.is_finite() && r2 <= max_r2;
-            // `distort::<true>` for a non-rational Brown lens (`brown_radial`, `brown_apply`).
-            let (s, ds) = (1.0 + k1 * r2 + k2 * r2 * r2, k1 + 2.0 * k2 * r2);
-            let u2 = u * u;
-            let v2 = v * v;
-            let uv = u * v;
-            let radial = s - 1.0;
-            let ud = u + (u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2));
-            let vd = v + (v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2));
-            let j00 = s + 2.0 * u2 * ds + 2.0 * p1 * v + 6.0 * p2 * u;
-            let j01 = 2.0 * uv * ds + 2.0 * p1 * u + 2.0 * p2 * v;
-            let j10 = 2.0 * uv * ds + 2.0 * p2 * v + 2.0 * p1 * u;
-            let j11 = s + 2.0 * v2 * ds + 2.0 * p2 * u + 6.0 * p1 * v;
+            // `distort::<true>` for a non-rational Brown lens: the same helpers.
+            let (s, ds) = brown_radial(k, false, r2);
+            let (ud, vd) = brown_colmap_value(u, v, r2, s, p1, p2);
+            let j = brown_apply(u, v, s, ds, p1, p2).2;
+            let (j00, j01, j10, j11) = (j[(0, 0)], j[(0, 1)], j[(1, 0)], j[(1, 1)]);
             // `project_with_jacobian`.
             let px = [self.fx * ud + self.cx, self.fy * vd + self.cy];
             let inv_z = 1.0 / p.z;
@@ -753,7 +745,7 @@ fn distort_with_jacobian(lens: &Lens, u: f64, v: f64) -> (f64, f64, Matrix2<f64>
 }
 
 /// Radial factor `s(r2)` and `ds/d(r2)` of the Brown model.
-#[inline]
+#[inline(always)]
 fn brown_radial(k: &[f64; 6], rational: bool, r2: f64) -> (f64, f64) {
     let [k1, k2, k3, k4, k5, k6] = *k;
     if rational {
@@ -770,8 +762,21 @@ fn brown_radial(k: &[f64; 6], rational: bool, r2: f64) -> (f64, f64) {
     }
 }
 
+/// The distorted point of a non-rational Brown lens (`s = 1 + radial`), evaluated exactly as
+/// COLMAP does: `u + (u radial + tangential)`.
+#[inline(always)]
+fn brown_colmap_value(u: f64, v: f64, r2: f64, s: f64, p1: f64, p2: f64) -> (f64, f64) {
+    let u2 = u * u;
+    let v2 = v * v;
+    let uv = u * v;
+    let radial = s - 1.0;
+    let ud = u + (u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2));
+    let vd = v + (v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2));
+    (ud, vd)
+}
+
 /// Brown-type distortion with radial factor `s`, `s' = ds/dr2`, tangential `p1, p2`.
-#[inline]
+#[inline(always)]
 fn brown_apply(u: f64, v: f64, s: f64, ds: f64, p1: f64, p2: f64) -> (f64, f64, Matrix2<f64>) {
     let u2 = u * u;
     let v2 = v * v;
@@ -914,13 +919,7 @@ fn distort<const JAC: bool>(lens: &Lens, u: f64, v: f64) -> (f64, f64, Matrix2<f
             let r2 = u * u + v * v;
             let (s, ds) = brown_radial(k, rational, r2);
             if !rational {
-                // Evaluate exactly as COLMAP does: u + (u radial + tangential).
-                let u2 = u * u;
-                let v2 = v * v;
-                let uv = u * v;
-                let radial = s - 1.0;
-                let ud = u + (u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u2));
-                let vd = v + (v * radial + 2.0 * p2 * uv + p1 * (r2 + 2.0 * v2));
+                let (ud, vd) = brown_colmap_value(u, v, r2, s, p1, p2);
                 let j = if JAC {
                     brown_apply(u, v, s, ds, p1, p2).2
                 } else {
