@@ -270,24 +270,8 @@ const MAX_GRID_CELLS: f32 = 1_048_576.0;
 
 /// Stable counting sort of `(item, key)` pairs by key (< `n_keys`): the items in key order.
 fn counting_sort(keys: &[(u32, usize)], n_keys: usize) -> Vec<u32> {
-    let mut counts = vec![0u32; n_keys + 1];
-    for &(_, k) in keys {
-        if let Some(c) = counts.get_mut(k + 1) {
-            *c += 1;
-        }
-    }
-    for i in 1..counts.len() {
-        counts[i] += counts[i - 1];
-    }
-    let mut out = vec![0u32; keys.len()];
-    for &(item, k) in keys {
-        if let Some(slot) = counts.get_mut(k) {
-            if let Some(o) = out.get_mut(*slot as usize) {
-                *o = item;
-            }
-            *slot += 1;
-        }
-    }
+    let mut out = Vec::new();
+    counting_sort_into(keys, n_keys, &mut Vec::new(), &mut out);
     out
 }
 

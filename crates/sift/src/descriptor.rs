@@ -5,7 +5,6 @@
 use std::f64::consts::PI;
 
 use crate::fastmath::{expn, expn_lookup, expn_split, fast_atan2_f, fast_sqrt_f};
-
 use crate::simd::{dispatch, Isa};
 use crate::Normalization;
 
@@ -682,6 +681,23 @@ mod tests {
         assert!(zero.iter().all(|&v| v == 0));
     }
 
+    /// The gradient planes of a whole `w x h` image (baseline copy).
+    fn gradients(img: &[f32], w: usize, h: usize) -> Vec<f32> {
+        let mut g = vec![0f32; 2 * w * h];
+        gradient_rows(Isa::PLAIN, img, w, h, 0, 0, h, &mut g, 1);
+        g
+    }
+
+    /// A view of all rows of [`gradients`]' output.
+    fn whole_level(g: &[f32], w: usize, h: usize) -> GradView<'_> {
+        GradView {
+            data: g,
+            width: w,
+            height: h,
+            first_row: 0,
+        }
+    }
+
     /// VLFeat's descriptor loop written plainly: every sample of the (2W+1)^2 window, tested
     /// one by one, accumulated in scan order; the same per-sample formulas (VLFeat's double
     /// arithmetic, `fast_expn`, the reciprocal of `sbp`).
@@ -769,14 +785,8 @@ mod tests {
         let mut rng = crate::simd::test_rng::Rng(31337);
         let (w, h) = (90, 80);
         let img: Vec<f32> = (0..w * h).map(|_| rng.unit()).collect();
-        let mut g = vec![0f32; 2 * w * h];
-        gradient_rows(Isa::PLAIN, &img, w, h, 0, 0, h, &mut g, 1);
-        let level = GradView {
-            data: &g,
-            width: w,
-            height: h,
-            first_row: 0,
-        };
+        let g = gradients(&img, w, h);
+        let level = whole_level(&g, w, h);
         for i in 0..1000 {
             let k = OctaveKeypoint {
                 x: rng.range(-1.0, w as f64 + 1.0),
@@ -812,14 +822,8 @@ mod tests {
         // intensity increases along +x: gradient angle 0 -> orientation near 0 (or 2 pi)
         let (w, h) = (41, 41);
         let data: Vec<f32> = (0..w * h).map(|i| (i % w) as f32 * 0.01).collect();
-        let mut g = vec![0f32; 2 * w * h];
-        gradient_rows(Isa::PLAIN, &data, w, h, 0, 0, h, &mut g, 1);
-        let level = GradView {
-            data: &g,
-            width: w,
-            height: h,
-            first_row: 0,
-        };
+        let g = gradients(&data, w, h);
+        let level = whole_level(&g, w, h);
         let k = OctaveKeypoint {
             x: 20.0,
             y: 20.0,
@@ -832,9 +836,8 @@ mod tests {
         assert!(d < 0.1, "angle {}", a[0]);
         // ramp along +y (image down): angle pi/2
         let data: Vec<f32> = (0..w * h).map(|i| (i / w) as f32 * 0.01).collect();
-        let mut g2 = vec![0f32; 2 * w * h];
-        gradient_rows(Isa::PLAIN, &data, w, h, 0, 0, h, &mut g2, 1);
-        let level = GradView { data: &g2, ..level };
+        let g2 = gradients(&data, w, h);
+        let level = whole_level(&g2, w, h);
         let n = orientations::<false>(&level, &k, &mut a);
         assert!(n >= 1);
         assert!((a[0] - PI / 2.0).abs() < 0.1, "angle {}", a[0]);

@@ -759,6 +759,16 @@ mod tests {
     use super::*;
     use crate::simd::test_rng::Rng;
 
+    /// A DoG view of four Gaussian levels holding rows `first_row..first_row + rows`.
+    fn dog_of(levels: &[Vec<f32>], w: usize, first_row: usize, rows: usize) -> DogView<'_> {
+        DogView {
+            g: [&levels[0], &levels[1], &levels[2], &levels[3]],
+            w,
+            first_row,
+            rows,
+        }
+    }
+
     /// The extremum scan's AVX2 copy finds exactly the baseline copy's candidates on random
     /// DoG stacks (noise gives extrema everywhere), for widths around the block size.
     #[test]
@@ -772,12 +782,7 @@ mod tests {
                         .collect()
                 })
                 .collect();
-            let dog = DogView {
-                g: [&levels[0], &levels[1], &levels[2], &levels[3]],
-                w,
-                first_row: 3,
-                rows,
-            };
+            let dog = dog_of(&levels, w, 3, rows);
             for peak in [0.0005, 0.004, 0.02] {
                 let plain = find_candidates(Isa::PLAIN, &dog, 3, 3 + rows, w, peak);
                 for isa in Isa::available() {
@@ -812,12 +817,7 @@ mod tests {
                         .collect()
                 })
                 .collect();
-            let dog = DogView {
-                g: [&levels[0], &levels[1], &levels[2], &levels[3]],
-                w,
-                first_row: 0,
-                rows,
-            };
+            let dog = dog_of(&levels, w, 0, rows);
             for peak in [0.0001, 0.003] {
                 let thr = smallest_f32_at_least(0.8 * peak);
                 let mut want = Vec::new();
@@ -842,7 +842,8 @@ mod tests {
                                 }
                             }
                         }
-                        if gt || (v < thr && lt) {
+                        // (`gt` and `lt` exclude each other: thr > 0)
+                        if gt || lt {
                             want.push((x, y));
                         }
                     }
