@@ -17,6 +17,13 @@ use crate::projection::{
 use crate::refine::{refine_pose, CamFromWorld, Correspondence, RefineConfig, Refinement};
 use crate::regions::{change_regions, ChangeRegion, RegionConfig};
 
+/// Default of [`FrameConfig::first_pass_max_features`]. Refinement needs far fewer matches
+/// than a frame has (at least `RefineConfig::min_inliers`, 15): on the simulator trials (20
+/// seeds x 12 frames each, trials 1-3) 120, 250, 500, 1000 and 2000 give the same recall,
+/// precision and false-region figures, and on the fixture flights 500 and 2000 the same
+/// score (`docs/benchmarks.md`); 500 keeps a wide margin for frames where few features match.
+pub const DEFAULT_FIRST_PASS_MAX_FEATURES: usize = 500;
+
 /// Parameters of [`detect_frame`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameConfig {
@@ -57,7 +64,7 @@ impl Default for FrameConfig {
             },
             second_pass_covariance_scale: 4.0,
             regions: RegionConfig::default(),
-            first_pass_max_features: 2000,
+            first_pass_max_features: DEFAULT_FIRST_PASS_MAX_FEATURES,
         }
     }
 }

@@ -362,7 +362,7 @@ impl Default for RefineSection {
             second_pass_min_radius_px: 4.0,
             second_pass_max_radius_px: 16.0,
             second_pass_covariance_scale: 4.0,
-            first_pass_max_features: 2000,
+            first_pass_max_features: FrameConfig::default().first_pass_max_features,
         }
     }
 }

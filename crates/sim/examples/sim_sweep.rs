@@ -1,6 +1,9 @@
 //! Runs the simulator over several seeds of each trial and prints per-trial figures (the
 //! numbers recorded in docs/benchmarks.md). Usage:
 //! `sim_sweep [SEEDS] [FRAMES] [TRIALS...]` (defaults: 20 seeds, 12 frames, trials 1 2 3).
+//! Detector overrides from the environment: `SIM_SPHERE` (sphere points), `SIM_EPS`,
+//! `SIM_MINPTS`, `SIM_MINSCORE`, `SIM_MINFEAT` (regions), `SIM_FIRST_PASS_MAX` (first-pass
+//! feature count).
 
 use mapdelta_sim::scene::default_fixture_dir;
 use mapdelta_sim::{run_simulation, Scene, SimConfig};
@@ -47,6 +50,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             }
             if let Some(v) = env_f64("SIM_MINFEAT") {
                 cfg.detector.regions.min_features = v as usize;
+            }
+            if let Some(v) = env_f64("SIM_FIRST_PASS_MAX") {
+                cfg.detector.first_pass_max_features = v as usize;
             }
             let run = run_simulation(&scene, &cfg)?;
             if let (Some(dir), 1) = (std::env::var_os("SIM_PNG_DIR"), seed) {
