@@ -323,12 +323,11 @@ fn grid_dims(
 
 /// What the point grid's geometry needs from the projected points with a radius (NaN radii
 /// left out): their pixel bounds, the largest ratio-circle radius `max(r, ratio_radius_px)`
-/// (at least 0), and the sum and count of those radii.
+/// (at least 0), and how many there are.
 struct PointExtent {
     /// `[x_min, y_min, x_max, y_max]`, pixels (empty, i.e. min > max, without points).
     bounds: [f32; 4],
     max_radius: f32,
-    sum_ratio_radius_px: f64,
     count: usize,
 }
 
@@ -341,7 +340,6 @@ impl PointExtent {
             f32::NEG_INFINITY,
         ],
         max_radius: 0.0,
-        sum_ratio_radius_px: 0.0,
         count: 0,
     };
 
@@ -358,7 +356,6 @@ impl PointExtent {
         *y_max = y_max.max(p.pixel_px[1]);
         let rw = r.max(ratio_radius_px);
         self.max_radius = self.max_radius.max(rw);
-        self.sum_ratio_radius_px += f64::from(rw);
         self.count += 1;
     }
 
@@ -973,23 +970,33 @@ pub fn directed_match_reference(
     Ok(finish(projected, &candidate, stats, &mut Vec::new()))
 }
 
-/// The candidates of one feature in [`Matcher`]'s pipeline: local indices in the point grid,
-/// map indices (descriptor rows) and own-circle flags, in the reference's visiting order.
+/// The candidates of one feature in [`Matcher`]'s pipeline, in the reference's visiting order:
+/// local indices in the point grid with the own-circle flag in the top bit
+/// ([`OWN_FLAG`]), and their map indices (descriptor rows).
 #[derive(Debug, Default)]
 struct Candidates {
     /// Feature index (`u32::MAX`: nothing pending).
     feature: u32,
-    local: Vec<u32>,
+    /// `packed[..len]` are the candidates; the rest is room for branch-free writes.
+    packed: Vec<u32>,
+    len: usize,
     map_rows: Vec<u32>,
-    own: Vec<bool>,
 }
+
+/// Top bit of a [`Candidates`] entry: the feature lies inside the point's own circle.
+const OWN_FLAG: u32 = 1 << 31;
 
 impl Candidates {
     fn clear(&mut self) {
         self.feature = u32::MAX;
-        self.local.clear();
+        self.len = 0;
         self.map_rows.clear();
-        self.own.clear();
+    }
+
+    /// The candidates' packed entries.
+    #[inline(always)]
+    fn entries(&self) -> &[u32] {
+        self.packed.get(..self.len).unwrap_or(&[])
     }
 }
 
@@ -1017,6 +1024,8 @@ pub struct Matcher {
     /// The projected points in the grid's local order (row-major cells, projected order within
     /// a cell), as the reference's `Grid::build` orders them.
     points: Vec<GridPoint>,
+    /// The circle-test fields of `points`, as lanes.
+    lanes: PointLanes,
     /// Per projected point: its point-grid cell (`u32::MAX`: skipped).
     cells: Vec<u32>,
     next_slot: Vec<u32>,
@@ -1061,6 +1070,7 @@ impl Matcher {
         let mut grid = self.grid.take().unwrap_or_else(Grid::empty);
         grid.set_geometry(ext.bounds, ext.max_radius, ext.cell_size(cfg.cell_size_px));
         self.fill_points(&mut grid, projected, cfg.ratio_radius_px);
+        self.lanes.fill(&self.points);
         let mut stats = MatchStats {
             points_bucketed: self.points.len() as u32,
             grid_cells: (grid.cols * grid.rows) as u32,
@@ -1174,8 +1184,14 @@ impl Matcher {
                 prefetch_descriptor(q);
             }
             self.gathering.clear();
-            let n_inside =
-                gather_candidates(grid, &self.points, kp.x_px, kp.y_px, &mut self.gathering);
+            let n_inside = gather_candidates(
+                grid,
+                &self.points,
+                &self.lanes,
+                kp.x_px,
+                kp.y_px,
+                &mut self.gathering,
+            );
             // A feature without a candidate inside its own circle is NoCandidate, with no
             // distance computed (as in the reference): it does not enter the pipeline.
             if n_inside > 0 {
@@ -1225,7 +1241,8 @@ impl Matcher {
         let mut best = u64::MAX;
         let mut second_d = u32::MAX;
         let mut inside = u64::MAX;
-        for (k, (&d, &own)) in self.dists.iter().zip(&c.own).enumerate() {
+        for (k, (&d, &e)) in self.dists.iter().zip(c.entries()).enumerate() {
+            let own = e & OWN_FLAG != 0;
             let cand = (u64::from(d) << 32) | k as u64;
             let lt = cand < best;
             second_d = if lt {
@@ -1251,13 +1268,67 @@ impl Matcher {
             )
         };
         let pi = c
-            .local
+            .entries()
             .get(best_pos)
-            .and_then(|&l| self.points.get(l as usize))
+            .and_then(|&e| self.points.get((e & !OWN_FLAG) as usize))
             .map_or(u32::MAX, |p| p.projected_index);
         if let Some(slot) = self.candidate.get_mut(fi as usize) {
             *slot = verdict(cfg, pi, best_d, other_d, candidates);
         }
+    }
+}
+
+/// Lane width of [`PointLanes`]' circle tests.
+const LANES: usize = 8;
+
+/// The circle-test fields of [`Matcher`]'s points as separate arrays in local order (a
+/// sequential copy of the [`GridPoint`] records once they are bucketed), each padded with
+/// [`LANES`] entries so that every run can be tested a whole chunk of lanes at a time.
+#[derive(Debug, Default)]
+struct PointLanes {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    r2w: Vec<f32>,
+    r2: Vec<f32>,
+}
+
+impl PointLanes {
+    /// Copies the fields of `points` (padding: NaN centres, which no circle test accepts).
+    #[inline(always)]
+    fn fill(&mut self, points: &[GridPoint]) {
+        self.x.clear();
+        self.y.clear();
+        self.r2w.clear();
+        self.r2.clear();
+        self.x.extend(points.iter().map(|p| p.x));
+        self.y.extend(points.iter().map(|p| p.y));
+        self.r2w.extend(points.iter().map(|p| p.r2w));
+        self.r2.extend(points.iter().map(|p| p.r2));
+        for v in [&mut self.x, &mut self.y, &mut self.r2w, &mut self.r2] {
+            v.extend(std::iter::repeat_n(f32::NAN, LANES));
+        }
+    }
+
+    /// Bit masks of the chunk of [`LANES`] points starting at local index `i`: bit j of the
+    /// first is set when point i + j's ratio circle contains (x, y) (`d2 <= rw²`, the
+    /// reference's expression, feature minus point), of the second when its own circle does
+    /// (`d2 <= r²`). `None` past the padded end.
+    #[inline(always)]
+    fn chunk_masks(&self, i: usize, x: f32, y: f32) -> Option<(u32, u32)> {
+        let xs: &[f32; LANES] = self.x.get(i..i + LANES)?.try_into().ok()?;
+        let ys: &[f32; LANES] = self.y.get(i..i + LANES)?.try_into().ok()?;
+        let rw: &[f32; LANES] = self.r2w.get(i..i + LANES)?.try_into().ok()?;
+        let ro: &[f32; LANES] = self.r2.get(i..i + LANES)?.try_into().ok()?;
+        let mut wide = 0u32;
+        let mut own = 0u32;
+        for j in 0..LANES {
+            let dx = x - xs[j];
+            let dy = y - ys[j];
+            let d2 = dx * dx + dy * dy;
+            wide |= u32::from(d2 <= rw[j]) << j;
+            own |= u32::from(d2 <= ro[j]) << j;
+        }
+        Some((wide, own))
     }
 }
 
@@ -1277,51 +1348,66 @@ struct GridPoint {
 
 /// The candidates of a feature at (x, y): every point of the reference's candidate cell runs
 /// whose ratio circle contains it (`d2 <= rw²`, the reference's expression, feature minus
-/// point), in local order, with its own-circle flag (`d2 <= r²`). Returns how many are inside
-/// their own circle.
+/// point), in local order, with its own-circle flag (`d2 <= r²`), and their map rows. Returns
+/// how many are inside their own circle.
 ///
-/// Per run of cells, a branch-free loop compacts the local indices of the hits; the few hits
-/// then get their flags and map rows.
+/// Each run of cells is tested [`LANES`] points at a time (a loop the compiler vectorises into
+/// compares and a mask). Every lane's entry is then written, and the write position advances
+/// by the lane's hit bit: a compaction without data-dependent branches.
 #[inline]
 fn gather_candidates(
     grid: &Grid,
     points: &[GridPoint],
+    lanes: &PointLanes,
     x: f32,
     y: f32,
     out: &mut Candidates,
 ) -> usize {
     let mut n_inside = 0usize;
     grid.for_each_candidate_range(x, y, |a, b| {
-        let Some(run) = points.get(a..b) else {
+        let chunks = (b - a).div_ceil(LANES);
+        let need = out.len + chunks * LANES;
+        if out.packed.len() < need {
+            out.packed.resize(need.next_power_of_two(), 0);
+        }
+        let Some(dst) = out.packed.get_mut(out.len..need) else {
             return;
         };
-        let start = out.local.len();
-        out.local.resize(start + run.len(), 0);
         let mut n = 0usize;
-        if let Some(dst) = out.local.get_mut(start..) {
-            for (k, p) in run.iter().enumerate() {
-                let dx = x - p.x;
-                let dy = y - p.y;
-                let d2 = dx * dx + dy * dy;
+        for c in 0..chunks {
+            let i = a + c * LANES;
+            let Some((wide, own)) = lanes.chunk_masks(i, x, y) else {
+                break;
+            };
+            let left = b - i;
+            let valid = if left >= LANES {
+                u32::MAX
+            } else {
+                (1u32 << left) - 1
+            };
+            let hits = wide & valid;
+            n_inside += (own & hits).count_ones() as usize;
+            for j in 0..LANES {
                 if let Some(slot) = dst.get_mut(n) {
-                    *slot = (a + k) as u32;
+                    *slot = (i + j) as u32 | (own >> j & 1) << 31;
                 }
-                n += usize::from(d2 <= p.r2w);
+                n += (hits >> j & 1) as usize;
             }
         }
-        out.local.truncate(start + n);
-        for &l in out.local.get(start..).unwrap_or(&[]) {
-            let Some(p) = points.get(l as usize) else {
-                continue;
-            };
-            let dx = x - p.x;
-            let dy = y - p.y;
-            let own = dx * dx + dy * dy <= p.r2;
-            n_inside += usize::from(own);
-            out.own.push(own);
-            out.map_rows.push(p.map_index);
-        }
+        out.len += n;
     });
+    let Candidates {
+        packed,
+        len,
+        map_rows,
+        ..
+    } = out;
+    for &e in packed.get(..*len).unwrap_or(&[]) {
+        let row = points
+            .get((e & !OWN_FLAG) as usize)
+            .map_or(u32::MAX, |p| p.map_index);
+        map_rows.push(row);
+    }
     n_inside
 }
 

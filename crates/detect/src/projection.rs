@@ -382,22 +382,36 @@ impl<'a> RadiusStream<'a> {
         }
     }
 
-    #[inline]
+    /// The radius of one point, shortcut or in full (the point-by-point form the batch is
+    /// tested against).
+    #[cfg(test)]
     fn radius_px(&mut self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
-        if self.try_floor {
-            self.tried += 1;
-            if let Some(r) = self
-                .rule
-                .floor_radius_px_near(pc, jac, &mut self.norm_guess)
-            {
-                self.hits += 1;
-                return r;
-            }
-            if self.tried >= 256 && self.hits < self.tried / 4 {
-                self.try_floor = false;
-            }
+        match self.floor_shortcut(pc, jac) {
+            Some(r) => r,
+            None => self.rule.full_radius_px(pc, jac),
         }
-        self.rule.full_radius_px(pc, jac)
+    }
+
+    /// The floor, when the shortcut is still tried and proves the radius is at it; `None`
+    /// means the radius has to be computed in full. The shortcut is given up after 256 tries
+    /// if fewer than a quarter of them hit.
+    #[inline]
+    fn floor_shortcut(&mut self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> Option<f32> {
+        if !self.try_floor {
+            return None;
+        }
+        self.tried += 1;
+        if let Some(r) = self
+            .rule
+            .floor_radius_px_near(pc, jac, &mut self.norm_guess)
+        {
+            self.hits += 1;
+            return Some(r);
+        }
+        if self.tried >= 256 && self.hits < self.tried / 4 {
+            self.try_floor = false;
+        }
+        None
     }
 }
 
@@ -532,12 +546,15 @@ impl CholeskyLanes<'_> {
     }
 }
 
-/// Points of a projection pass waiting for their radius. Once the [`RadiusStream`] has given up
-/// the floor shortcut (the first pass, after 256 points), the radii of a Cholesky rule are
-/// computed [`RADIUS_BATCH`] at a time by [`CholeskyLanes`] (4-wide on AVX2); until then, and
-/// for other rules, point by point through the stream. Same radii in every case.
+/// Points of a projection pass waiting for their radius. A point the [`RadiusStream`]'s floor
+/// shortcut cannot settle (every point, once the stream has given the shortcut up: the first
+/// pass, after 256 points) gets its radius, for a Cholesky rule, [`RADIUS_BATCH`] at a time
+/// from [`CholeskyLanes`] (4-wide on AVX2); for other rules point by point from the stream.
+/// Same radii in every case.
 struct RadiusBatch {
-    pending: Vec<LaneInput>,
+    /// Queued points: index into the output points and lane input.
+    pending: Vec<(usize, LaneInput)>,
+    inputs: Vec<LaneInput>,
     radii: Vec<f32>,
 }
 
@@ -548,12 +565,14 @@ impl RadiusBatch {
     fn new() -> RadiusBatch {
         RadiusBatch {
             pending: Vec::with_capacity(RADIUS_BATCH),
+            inputs: Vec::with_capacity(RADIUS_BATCH),
             radii: Vec::with_capacity(RADIUS_BATCH),
         }
     }
 
     /// Gives the last point of `points` (camera-frame position `pc`, Jacobian `jac`) its
-    /// radius, now or at the next flush.
+    /// radius: the floor shortcut's now, or else the full radius, queued for the lanes (at
+    /// the next flush) when the rule has them.
     #[inline]
     fn push(
         &mut self,
@@ -562,30 +581,36 @@ impl RadiusBatch {
         pc: &Vector3<f64>,
         jac: &Matrix2x3<f64>,
     ) {
-        if stream.try_floor || stream.rule.lanes().is_none() {
-            if let Some(p) = points.last_mut() {
-                p.radius_px = stream.radius_px(pc, jac);
+        let Some(last) = points.len().checked_sub(1) else {
+            return;
+        };
+        let shortcut = stream.floor_shortcut(pc, jac);
+        if shortcut.is_some() || stream.rule.lanes().is_none() {
+            if let Some(p) = points.get_mut(last) {
+                p.radius_px = shortcut.unwrap_or_else(|| stream.rule.full_radius_px(pc, jac));
             }
             return;
         }
-        self.pending.push(lane_input(pc, jac));
+        self.pending.push((last, lane_input(pc, jac)));
         if self.pending.len() == RADIUS_BATCH {
             self.flush(stream, points);
         }
     }
 
-    /// Fills in the radii of the queued points, the last `pending.len()` of `points`.
+    /// Fills in the radii of the queued points.
     fn flush(&mut self, stream: &RadiusStream<'_>, points: &mut [ProjectedPoint]) {
         if self.pending.is_empty() {
             return;
         }
         if let Some(lanes) = stream.rule.lanes() {
+            self.inputs.clear();
+            self.inputs
+                .extend(self.pending.iter().map(|&(_, input)| input));
             self.radii.clear();
             self.radii.resize(self.pending.len(), 0.0);
-            lanes.radii_into_best(&self.pending, &mut self.radii);
-            let start = points.len().saturating_sub(self.pending.len());
-            if let Some(tail) = points.get_mut(start..) {
-                for (p, &r) in tail.iter_mut().zip(&self.radii) {
+            lanes.radii_into_best(&self.inputs, &mut self.radii);
+            for (&(i, _), &r) in self.pending.iter().zip(&self.radii) {
+                if let Some(p) = points.get_mut(i) {
                     p.radius_px = r;
                 }
             }
@@ -1242,8 +1267,11 @@ mod tests {
         let cam = fixture_camera();
         let mut g = Gauss(23);
         let mut lane_rules = 0;
+        // Trials in which the shortcut stayed on and still missed some points (those are
+        // queued for the lanes between points it settled).
+        let mut mixed = 0;
         for trial in 0..12 {
-            let scale = [3e-3, 1e-2, 3e-4][trial % 3];
+            let scale = [3e-3, 1e-2, 3e-4, 1e-4, 4e-5][trial % 5];
             let a = Matrix6::from_fn(|_, _| g.normal() * scale);
             let mut cov = a * a.transpose();
             if trial % 4 == 3 {
@@ -1283,6 +1311,12 @@ mod tests {
                 batch.push(&mut stream, &mut points, pc, jac);
             }
             batch.flush(&stream, &mut points);
+            mixed += usize::from(
+                rule.lanes().is_some()
+                    && stream.try_floor
+                    && stream.hits > 0
+                    && stream.hits < stream.tried,
+            );
             for (k, (p, w)) in points.iter().zip(&want).enumerate() {
                 assert_eq!(
                     p.radius_px.to_bits(),
@@ -1309,6 +1343,7 @@ mod tests {
             }
         }
         assert!((6..12).contains(&lane_rules), "{lane_rules} lane rules");
+        assert!(mixed > 0, "no trial mixes shortcut hits and queued points");
     }
 
     #[test]

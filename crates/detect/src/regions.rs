@@ -224,6 +224,20 @@ pub fn candidate_regions(
     camera_size_px: (u32, u32),
     cfg: &RegionConfig,
 ) -> Result<Vec<ChangeRegion>, DetectError> {
+    candidate_regions_in_bands(features, projected, result, camera_size_px, cfg, None)
+}
+
+/// [`candidate_regions`] with the number of row bands of the box scans chosen (`Some(0)`: no
+/// bands, every item scanned per box; `None`: by the number of clusters to score). The result
+/// does not depend on it.
+fn candidate_regions_in_bands(
+    features: &FrameFeatures,
+    projected: &[ProjectedPoint],
+    result: &MatchResult,
+    camera_size_px: (u32, u32),
+    cfg: &RegionConfig,
+    bands: Option<usize>,
+) -> Result<Vec<ChangeRegion>, DetectError> {
     cfg.validate()?;
     features.validate()?;
     let kps = &features.keypoints;
@@ -275,17 +289,67 @@ pub fn candidate_regions(
     let frame_match_rate = rate(matched_feature.iter().filter(|&&m| m).count(), kps.len());
     let frame_seen_rate = rate(seen_point.iter().filter(|&&s| s).count(), projected.len());
 
+    // With enough boxes to score, their scans visit only the row bands a box overlaps; with
+    // few, every item once per box (the same items pass the same exact box test either way).
+    let all_members = clustering.members();
+    let scored = all_members
+        .iter()
+        .filter(|m| m.len() >= cfg.min_features)
+        .count();
+    let bands = bands.unwrap_or(if scored >= BANDED_SCAN_MIN_CLUSTERS {
+        (camera_size_px.1 as f32 / SCAN_BAND_PX).ceil().max(1.0) as usize
+    } else {
+        0
+    });
+    let feature_bands = (bands > 0).then(|| {
+        RowBands::build(
+            bands,
+            SCAN_BAND_PX,
+            kps.iter().zip(&matched_feature).map(|(kp, &m)| BandItem {
+                x_px: kp.x_px,
+                y_px: kp.y_px,
+                depth_m: 0.0,
+                flag: m,
+            }),
+        )
+    });
+    let point_bands = (bands > 0).then(|| {
+        RowBands::build(
+            bands,
+            SCAN_BAND_PX,
+            projected
+                .iter()
+                .zip(&seen_point)
+                .map(|(p, &seen)| BandItem {
+                    x_px: p.pixel_px[0],
+                    y_px: p.pixel_px[1],
+                    depth_m: p.depth_m,
+                    flag: seen,
+                }),
+        )
+    });
+
     // The score of a cluster box (only clusters that can be reported are scored).
     let score_region = |tight: &[f32; 4], indices: &[u32]| -> (f32, ScoreComponents) {
         let inner = inset(tight, cfg.inner_inset);
 
         // Local match rate over the frame features in the central part.
         let (mut features_inner, mut matched_inner) = (0u32, 0u32);
-        for (kp, &m) in kps.iter().zip(&matched_feature) {
-            if contains(&inner, kp.x_px, kp.y_px) {
+        let mut count = |x: f32, y: f32, matched: bool| {
+            if contains(&inner, x, y) {
                 features_inner += 1;
-                matched_inner += u32::from(m);
+                matched_inner += u32::from(matched);
             }
+        };
+        match &feature_bands {
+            Some(b) => b
+                .rows(inner[1], inner[3])
+                .iter()
+                .for_each(|f| count(f.x_px, f.y_px, f.flag)),
+            None => kps
+                .iter()
+                .zip(&matched_feature)
+                .for_each(|(kp, &m)| count(kp.x_px, kp.y_px, m)),
         }
         let llr_match = binomial_llr(
             matched_inner,
@@ -297,14 +361,24 @@ pub fn candidate_regions(
         // Occlusion test over the central part, with depth.
         let mut unseen_depths = Vec::new();
         let mut seen_depths = Vec::new();
-        for (p, &seen) in projected.iter().zip(&seen_point) {
-            if contains(&inner, p.pixel_px[0], p.pixel_px[1]) && p.depth_m.is_finite() {
+        let mut collect = |x: f32, y: f32, depth_m: f32, seen: bool| {
+            if contains(&inner, x, y) && depth_m.is_finite() {
                 if seen {
-                    seen_depths.push(p.depth_m);
+                    seen_depths.push(depth_m);
                 } else {
-                    unseen_depths.push(p.depth_m);
+                    unseen_depths.push(depth_m);
                 }
             }
+        };
+        match &point_bands {
+            Some(b) => b
+                .rows(inner[1], inner[3])
+                .iter()
+                .for_each(|p| collect(p.x_px, p.y_px, p.depth_m, p.flag)),
+            None => projected
+                .iter()
+                .zip(&seen_point)
+                .for_each(|(p, &seen)| collect(p.pixel_px[0], p.pixel_px[1], p.depth_m, seen)),
         }
         let mut expected_inner = unseen_depths.len() as u32;
         let (mut seen_inner, mut in_front_inner) = (0u32, 0u32);
@@ -365,7 +439,6 @@ pub fn candidate_regions(
 
     let (width, height) = (camera_size_px.0 as f32, camera_size_px.1 as f32);
     let mut regions = Vec::with_capacity(clustering.num_clusters);
-    let all_members = clustering.members();
     for (label, members) in all_members.iter().enumerate() {
         let mut indices: Vec<u32> = members
             .iter()
@@ -510,6 +583,107 @@ pub fn crop_region(image: &RgbImage, bbox_px: [f32; 4], padding_px: f32) -> Opti
         (y1 - y0) as u32,
     );
     Some(view.to_image())
+}
+
+/// Height of a row band of the score's box scans, pixels.
+const SCAN_BAND_PX: f32 = 8.0;
+
+/// With at least this many clusters to score, the box scans go through row bands (below it,
+/// sorting the items into bands costs more than scanning all of them once per cluster).
+const BANDED_SCAN_MIN_CLUSTERS: usize = 4;
+
+/// A frame feature (`flag`: matched) or projected map point (`flag`: seen) as the box scans
+/// read it.
+#[derive(Debug, Clone, Copy)]
+struct BandItem {
+    x_px: f32,
+    y_px: f32,
+    depth_m: f32,
+    flag: bool,
+}
+
+/// Items sorted into horizontal bands of rows (a counting sort by `floor(y / band_px)`, clamped
+/// into `[0, bands)`): the items whose y lies in `[y_lo, y_hi]` are all in one contiguous run.
+/// Items with a non-finite y are left out (no box contains them).
+struct RowBands {
+    band_px: f32,
+    /// `starts[b]..starts[b + 1]` are band b's items.
+    starts: Vec<u32>,
+    items: Vec<BandItem>,
+}
+
+impl RowBands {
+    fn build(
+        bands: usize,
+        band_px: f32,
+        items: impl Iterator<Item = BandItem> + Clone,
+    ) -> RowBands {
+        let bands = bands.max(1);
+        let inv_band = 1.0 / band_px;
+        let band_of = |y: f32| band_index(y, inv_band, bands);
+        let mut starts = vec![0u32; bands + 1];
+        for it in items.clone().filter(|it| it.y_px.is_finite()) {
+            if let Some(c) = starts.get_mut(band_of(it.y_px) + 1) {
+                *c += 1;
+            }
+        }
+        for b in 1..starts.len() {
+            starts[b] += starts[b - 1];
+        }
+        let n = starts.last().copied().unwrap_or(0) as usize;
+        let mut next = starts.clone();
+        let mut sorted = vec![
+            BandItem {
+                x_px: f32::NAN,
+                y_px: f32::NAN,
+                depth_m: f32::NAN,
+                flag: false,
+            };
+            n
+        ];
+        for it in items.filter(|it| it.y_px.is_finite()) {
+            let Some(slot) = next.get_mut(band_of(it.y_px)) else {
+                continue;
+            };
+            if let Some(dst) = sorted.get_mut(*slot as usize) {
+                *dst = it;
+            }
+            *slot += 1;
+        }
+        RowBands {
+            band_px,
+            starts,
+            items: sorted,
+        }
+    }
+
+    /// Every item whose y may lie in `[y_lo, y_hi]` (and others of the same bands); empty if
+    /// the interval is empty or not a number.
+    fn rows(&self, y_lo: f32, y_hi: f32) -> &[BandItem] {
+        if y_lo
+            .partial_cmp(&y_hi)
+            .is_none_or(|o| o == std::cmp::Ordering::Greater)
+        {
+            return &[];
+        }
+        let bands = self.starts.len().saturating_sub(1).max(1);
+        let inv_band = 1.0 / self.band_px;
+        let (lo, hi) = (
+            band_index(y_lo, inv_band, bands),
+            band_index(y_hi, inv_band, bands),
+        );
+        let a = self.starts.get(lo).copied().unwrap_or(0) as usize;
+        let b = self.starts.get(hi + 1).copied().unwrap_or(0) as usize;
+        self.items.get(a..b).unwrap_or(&[])
+    }
+}
+
+/// Band of a row coordinate: `floor(y / band)` clamped into `[0, bands)`, as a truncating
+/// cast (equal to the floor for the non-negative values that matter; negative values, whose
+/// band is 0 either way, and NaN convert to 0). Monotone in `y`, which is all the bands need.
+#[inline]
+fn band_index(y: f32, inv_band: f32, bands: usize) -> usize {
+    ((y * inv_band) as usize).min(bands.saturating_sub(1))
 }
 
 fn rate(count: usize, total: usize) -> f32 {
@@ -719,6 +893,154 @@ mod tests {
         assert_eq!(best.components.in_front_inner, 1);
         assert_eq!(best.components.seen_inner, 0);
         assert!(best.accepted);
+    }
+
+    /// Random features and projected points (some outside the image, some not finite), a
+    /// random match result, and clusters from a few blobs of unmatched features.
+    fn random_frame(seed: u64) -> (FrameFeatures, Vec<ProjectedPoint>, MatchResult) {
+        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut next = move || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 11) as f32 / (1u64 << 53) as f32
+        };
+        let mut keypoints = Vec::new();
+        for _ in 0..6 {
+            let (cx, cy) = (next() * 640.0, next() * 480.0);
+            for _ in 0..40 {
+                keypoints.push(kp(cx + next() * 40.0, cy + next() * 40.0));
+            }
+        }
+        for _ in 0..300 {
+            keypoints.push(kp(next() * 700.0 - 30.0, next() * 540.0 - 30.0));
+        }
+        keypoints.push(kp(f32::NAN, 10.0));
+        keypoints.push(kp(10.0, f32::INFINITY));
+        let n = keypoints.len();
+        let features = FrameFeatures {
+            keypoints,
+            descriptors: vec![[0u8; 128]; n],
+        };
+        let mut projected = Vec::new();
+        for i in 0..2000u32 {
+            let y = if i == 7 {
+                f32::NAN
+            } else {
+                next() * 540.0 - 30.0
+            };
+            projected.push(ProjectedPoint {
+                map_index: i,
+                pixel_px: [next() * 700.0 - 30.0, y],
+                depth_m: 2.0 + next() * 10.0,
+                radius_px: 4.0,
+            });
+        }
+        let mut result = MatchResult::default();
+        for f in 0..n as u32 {
+            // The blobs stay unmatched; a third of the rest matches.
+            if f >= 240 && next() < 0.33 {
+                result.matches.push(Match {
+                    feature_index: f,
+                    map_index: f,
+                    projected_index: f,
+                    distance_sq: 0,
+                });
+            } else {
+                result.unmatched_features.push(f);
+                result.unmatched_reasons.push(UnmatchedReason::NoCandidate);
+            }
+        }
+        for p in 0..projected.len() as u32 {
+            if next() < 0.5 {
+                result.unseen_points.push(p);
+            }
+        }
+        (features, projected, result)
+    }
+
+    #[test]
+    fn banded_box_scans_score_like_full_scans() {
+        let cfg = RegionConfig {
+            min_score: 0.0,
+            ..RegionConfig::default()
+        };
+        let mut scored = 0;
+        for seed in 1..=20 {
+            let (features, projected, result) = random_frame(seed);
+            let full = candidate_regions_in_bands(
+                &features,
+                &projected,
+                &result,
+                (640, 480),
+                &cfg,
+                Some(0),
+            )
+            .unwrap();
+            scored += full.iter().filter(|r| r.score > 0.0).count();
+            for bands in [1, 2, 7, 60, 1000] {
+                let banded = candidate_regions_in_bands(
+                    &features,
+                    &projected,
+                    &result,
+                    (640, 480),
+                    &cfg,
+                    Some(bands),
+                )
+                .unwrap();
+                assert_eq!(banded, full, "seed {seed}, {bands} bands");
+            }
+            let chosen =
+                candidate_regions(&features, &projected, &result, (640, 480), &cfg).unwrap();
+            assert_eq!(chosen, full, "seed {seed}, chosen bands");
+        }
+        assert!(
+            scored > 20,
+            "the test frames must have scored clusters ({scored})"
+        );
+    }
+
+    #[test]
+    fn row_bands_return_every_item_of_the_rows() {
+        let items: Vec<BandItem> = (0..500)
+            .map(|i| {
+                let y = match i % 50 {
+                    0 => f32::NAN,
+                    1 => -1e9,
+                    2 => 1e9,
+                    _ => (i as f32 * 7.31) % 520.0 - 10.0,
+                };
+                BandItem {
+                    x_px: i as f32,
+                    y_px: y,
+                    depth_m: 1.0,
+                    flag: i % 3 == 0,
+                }
+            })
+            .collect();
+        for bands in [1, 3, 64] {
+            let rb = RowBands::build(bands, SCAN_BAND_PX, items.iter().copied());
+            for (lo, hi) in [
+                (-5.0, 3.0),
+                (0.0, 0.0),
+                (100.0, 163.5),
+                (400.0, 2000.0),
+                (-1e10, 1e10),
+            ] {
+                let got: Vec<f32> = rb.rows(lo, hi).iter().map(|it| it.x_px).collect();
+                for it in &items {
+                    if it.y_px >= lo && it.y_px <= hi {
+                        assert!(
+                            got.contains(&it.x_px),
+                            "{bands} bands, [{lo}, {hi}]: {}",
+                            it.y_px
+                        );
+                    }
+                }
+            }
+            assert!(rb.rows(5.0, 1.0).is_empty());
+            assert!(rb.rows(f32::NAN, 1.0).is_empty());
+        }
     }
 
     #[test]
