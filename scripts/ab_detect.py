@@ -6,7 +6,8 @@ Usage: scripts/ab_detect.py [--all] ROUNDS BIN [BIN ...]
 Each round runs every binary once (`BIN OUTDIR 7 synthetic`: 7 repetitions per stage, median
 thread-CPU time), in a fresh random order each round, so that a change in machine load hits all
 of them alike. Prints,
-per chain stage, the median over the rounds and (in brackets) the best round, milliseconds.
+per chain stage, the median over the rounds and (in brackets) the best round, milliseconds;
+the sum of the stages without refinement; and `detect_frame` as one call (refinement included).
 With `--all`, the chimney leave-one-out scenarios too, one table per scenario.
 
 Build a binary of another revision with, e.g.:
@@ -60,11 +61,14 @@ def main():
                     per = res.setdefault(sc["name"], {}).setdefault(b, {})
                     for name, v in sc["chain_stages_us"].items():
                         per.setdefault(name, []).append(v["cpu"] / 1e3)
+                    per.setdefault("detect_frame (whole chain)", []).append(
+                        sc["stage_us"]["chain"]["cpu"] / 1e3
+                    )
     keys = ["projection", "first_match_subset", "reprojection", "second_match", "regions"]
     for scenario, per in res.items():
         print(f"== {scenario}")
         print("stage".ljust(30), *[os.path.basename(b)[:18].rjust(20) for b in bins])
-        for name in STAGES + ["sum (proj+match+regions)"]:
+        for name in STAGES + ["sum (proj+match+regions)", "detect_frame (whole chain)"]:
             cells = []
             for b in bins:
                 if name.startswith("sum"):

@@ -18,6 +18,9 @@
 //!
 //! Timings are single-threaded, median over REPS runs (default 21), as wall clock and as the
 //! thread's CPU time (the machine is shared; CPU time is what the drone's core would spend).
+//!
+//! `DETECT_BENCH_PROFILE=projection|first|refinement|reprojection|second|regions` spins on
+//! one stage of the first scenario (for `perf record`) and stops with an error.
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -473,15 +476,66 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
             &second_cfg,
         )?)
     })?;
-    if std::env::var_os("DETECT_BENCH_PROFILE_SECOND").is_some() {
-        // Profiling aid: spin on the second matching pass only.
-        for _ in 0..300 {
-            std::hint::black_box(directed_match(
+    if let Ok(stage) = std::env::var("DETECT_BENCH_PROFILE") {
+        // Profiling aid (`perf record`): spin on one chain stage, then stop.
+        let final_matches = if stage == "regions" {
+            Some(directed_match(
                 &proj2.points,
                 s.map.descriptors(),
                 &s.features,
                 &cfg.matching,
-            )?);
+            )?)
+        } else {
+            None
+        };
+        for _ in 0..300 {
+            match stage.as_str() {
+                "projection" => drop(std::hint::black_box(project_map_with_covariance(
+                    &s.map,
+                    &s.camera,
+                    &s.reported,
+                    &cov,
+                    &cfg.projection,
+                )?)),
+                "first" => drop(std::hint::black_box(directed_match(
+                    &proj.points,
+                    s.map.descriptors(),
+                    &sub,
+                    &cfg.matching,
+                )?)),
+                "refinement" => drop(std::hint::black_box(refine_pose(
+                    &s.camera,
+                    &s.reported,
+                    &corr,
+                    &cfg.refine,
+                )?)),
+                "reprojection" => drop(std::hint::black_box(reproject(
+                    &proj,
+                    &s.map,
+                    &s.camera,
+                    &refined.pose,
+                    &scaled,
+                    &second_cfg,
+                )?)),
+                "second" => drop(std::hint::black_box(directed_match(
+                    &proj2.points,
+                    s.map.descriptors(),
+                    &s.features,
+                    &cfg.matching,
+                )?)),
+                "regions" => {
+                    if let Some(m) = &final_matches {
+                        drop(std::hint::black_box(change_regions(
+                            &s.features,
+                            &proj2.points,
+                            m,
+                            (s.camera.width_px(), s.camera.height_px()),
+                            &cfg.regions,
+                        )?))
+                    }
+                }
+                other => return Err(format!("DETECT_BENCH_PROFILE={other}: expected projection, first, refinement, reprojection, second or regions").into()),
+            }
         }
         return Err("profiling run".into());
     }
