@@ -1184,7 +1184,7 @@ impl Matcher {
                 prefetch_descriptor(q);
             }
             self.gathering.clear();
-            let n_inside = gather_candidates(
+            let any_inside = gather_candidates(
                 grid,
                 &self.points,
                 &self.lanes,
@@ -1194,7 +1194,7 @@ impl Matcher {
             );
             // A feature without a candidate inside its own circle is NoCandidate, with no
             // distance computed (as in the reference): it does not enter the pipeline.
-            if n_inside > 0 {
+            if any_inside {
                 self.gathering.feature = fi;
                 std::mem::swap(&mut self.gathering, &mut self.pending);
                 // `gathering` now holds the previous pending feature (if any).
@@ -1319,6 +1319,30 @@ impl PointLanes {
         let ys: &[f32; LANES] = self.y.get(i..i + LANES)?.try_into().ok()?;
         let rw: &[f32; LANES] = self.r2w.get(i..i + LANES)?.try_into().ok()?;
         let ro: &[f32; LANES] = self.r2.get(i..i + LANES)?.try_into().ok()?;
+        #[cfg(target_arch = "x86_64")]
+        {
+            Some(chunk_masks_sse2(xs, ys, rw, ro, x, y))
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            Some(chunk_masks_lanes(xs, ys, rw, ro, x, y))
+        }
+    }
+}
+
+/// [`PointLanes::chunk_masks`] as plain loops over the lanes (the form for targets other than
+/// x86-64, and the one the x86-64 form is tested against).
+#[cfg(any(not(target_arch = "x86_64"), test))]
+#[inline(always)]
+fn chunk_masks_lanes(
+    xs: &[f32; LANES],
+    ys: &[f32; LANES],
+    rw: &[f32; LANES],
+    ro: &[f32; LANES],
+    x: f32,
+    y: f32,
+) -> (u32, u32) {
+    {
         let mut wide = 0u32;
         let mut own = 0u32;
         for j in 0..LANES {
@@ -1328,8 +1352,49 @@ impl PointLanes {
             wide |= u32::from(d2 <= rw[j]) << j;
             own |= u32::from(d2 <= ro[j]) << j;
         }
-        Some((wide, own))
+        (wide, own)
     }
+}
+
+/// [`chunk_masks_lanes`] with SSE2 (part of every x86-64 CPU, so no run-time check): the same
+/// IEEE operations per lane (subtract, two multiplies, add; `<=` is false for NaN in both),
+/// two 4-lane halves, and the comparisons' sign bits as the masks. The compiler does not find
+/// this form for the baseline target (it builds the masks bit by bit).
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+#[inline(always)]
+fn chunk_masks_sse2(
+    xs: &[f32; LANES],
+    ys: &[f32; LANES],
+    rw: &[f32; LANES],
+    ro: &[f32; LANES],
+    x: f32,
+    y: f32,
+) -> (u32, u32) {
+    use std::arch::x86_64::{
+        _mm_add_ps, _mm_cmple_ps, _mm_loadu_ps, _mm_movemask_ps, _mm_mul_ps, _mm_set1_ps,
+        _mm_sub_ps,
+    };
+    let mut wide = 0u32;
+    let mut own = 0u32;
+    // SAFETY: SSE and SSE2 are part of the x86-64 baseline (every x86-64 CPU runs them; the
+    // intrinsics are `unsafe` only because they carry `#[target_feature]`). `k` is 0 or 4, so
+    // each unaligned 4-float load reads elements k..k + 4 of an array of LANES = 8 floats.
+    unsafe {
+        let (fx, fy) = (_mm_set1_ps(x), _mm_set1_ps(y));
+        for k in [0, 4] {
+            let px = _mm_loadu_ps(xs.as_ptr().add(k));
+            let py = _mm_loadu_ps(ys.as_ptr().add(k));
+            let pw = _mm_loadu_ps(rw.as_ptr().add(k));
+            let po = _mm_loadu_ps(ro.as_ptr().add(k));
+            let dx = _mm_sub_ps(fx, px);
+            let dy = _mm_sub_ps(fy, py);
+            let d2 = _mm_add_ps(_mm_mul_ps(dx, dx), _mm_mul_ps(dy, dy));
+            wide |= (_mm_movemask_ps(_mm_cmple_ps(d2, pw)) as u32) << k;
+            own |= (_mm_movemask_ps(_mm_cmple_ps(d2, po)) as u32) << k;
+        }
+    }
+    (wide, own)
 }
 
 /// One projected point in [`Matcher`]'s grid: centre, squared ratio-circle and own radius,
@@ -1349,7 +1414,7 @@ struct GridPoint {
 /// The candidates of a feature at (x, y): every point of the reference's candidate cell runs
 /// whose ratio circle contains it (`d2 <= rw²`, the reference's expression, feature minus
 /// point), in local order, with its own-circle flag (`d2 <= r²`), and their map rows. Returns
-/// how many are inside their own circle.
+/// whether any of them has the feature inside its own circle.
 ///
 /// Each run of cells is tested [`LANES`] points at a time (a loop the compiler vectorises into
 /// compares and a mask). Every lane's entry is then written, and the write position advances
@@ -1362,8 +1427,8 @@ fn gather_candidates(
     x: f32,
     y: f32,
     out: &mut Candidates,
-) -> usize {
-    let mut n_inside = 0usize;
+) -> bool {
+    let mut inside = 0u32;
     grid.for_each_candidate_range(x, y, |a, b| {
         let chunks = (b - a).div_ceil(LANES);
         let need = out.len + chunks * LANES;
@@ -1386,7 +1451,7 @@ fn gather_candidates(
                 (1u32 << left) - 1
             };
             let hits = wide & valid;
-            n_inside += (own & hits).count_ones() as usize;
+            inside |= own & hits;
             for j in 0..LANES {
                 if let Some(slot) = dst.get_mut(n) {
                     *slot = (i + j) as u32 | (own >> j & 1) << 31;
@@ -1408,7 +1473,7 @@ fn gather_candidates(
             .map_or(u32::MAX, |p| p.map_index);
         map_rows.push(row);
     }
-    n_inside
+    inside != 0
 }
 
 #[cfg(test)]
@@ -1840,6 +1905,46 @@ mod tests {
             total_ambiguous > 1000,
             "and ties / ambiguity: {total_ambiguous}"
         );
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn sse2_chunk_masks_equal_the_lane_loops() {
+        let mut s = 99u64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            s
+        };
+        let specials = [f32::NAN, f32::INFINITY, -0.0, 0.0, 1e-30, 3.0];
+        let mut hits = 0u32;
+        for trial in 0..20_000 {
+            let mut v = |scale: f32| -> [f32; LANES] {
+                std::array::from_fn(|_| match next() % 16 {
+                    0 => specials[(next() % specials.len() as u64) as usize],
+                    _ => (next() % 2001) as f32 / 2000.0 * scale,
+                })
+            };
+            let (xs, ys, rw, ro) = (v(20.0), v(20.0), v(60.0), v(30.0));
+            let (x, y) = if trial % 7 == 0 {
+                // On a point: d2 = 0, equal to a zero radius.
+                (xs[0], ys[0])
+            } else {
+                (
+                    (next() % 2001) as f32 / 100.0,
+                    (next() % 2001) as f32 / 100.0,
+                )
+            };
+            let want = chunk_masks_lanes(&xs, &ys, &rw, &ro, x, y);
+            assert_eq!(
+                chunk_masks_sse2(&xs, &ys, &rw, &ro, x, y),
+                want,
+                "trial {trial}"
+            );
+            hits += want.0.count_ones() + want.1.count_ones();
+        }
+        assert!(hits > 10_000, "the inputs must hit circles: {hits}");
     }
 
     #[test]

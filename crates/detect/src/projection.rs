@@ -552,9 +552,9 @@ impl CholeskyLanes<'_> {
 /// from [`CholeskyLanes`] (4-wide on AVX2); for other rules point by point from the stream.
 /// Same radii in every case.
 struct RadiusBatch {
-    /// Queued points: index into the output points and lane input.
-    pending: Vec<(usize, LaneInput)>,
-    inputs: Vec<LaneInput>,
+    /// Queued points: index into the output points, and lane input (index-aligned).
+    targets: Vec<usize>,
+    pending: Vec<LaneInput>,
     radii: Vec<f32>,
 }
 
@@ -564,8 +564,8 @@ const RADIUS_BATCH: usize = 64;
 impl RadiusBatch {
     fn new() -> RadiusBatch {
         RadiusBatch {
+            targets: Vec::with_capacity(RADIUS_BATCH),
             pending: Vec::with_capacity(RADIUS_BATCH),
-            inputs: Vec::with_capacity(RADIUS_BATCH),
             radii: Vec::with_capacity(RADIUS_BATCH),
         }
     }
@@ -591,7 +591,8 @@ impl RadiusBatch {
             }
             return;
         }
-        self.pending.push((last, lane_input(pc, jac)));
+        self.targets.push(last);
+        self.pending.push(lane_input(pc, jac));
         if self.pending.len() == RADIUS_BATCH {
             self.flush(stream, points);
         }
@@ -603,18 +604,16 @@ impl RadiusBatch {
             return;
         }
         if let Some(lanes) = stream.rule.lanes() {
-            self.inputs.clear();
-            self.inputs
-                .extend(self.pending.iter().map(|&(_, input)| input));
             self.radii.clear();
             self.radii.resize(self.pending.len(), 0.0);
-            lanes.radii_into_best(&self.inputs, &mut self.radii);
-            for (&(i, _), &r) in self.pending.iter().zip(&self.radii) {
+            lanes.radii_into_best(&self.pending, &mut self.radii);
+            for (&i, &r) in self.targets.iter().zip(&self.radii) {
                 if let Some(p) = points.get_mut(i) {
                     p.radius_px = r;
                 }
             }
         }
+        self.targets.clear();
         self.pending.clear();
     }
 }

@@ -280,12 +280,17 @@ fn candidate_regions_in_bands(
             *flag = false;
         }
     }
-    let reason_of: std::collections::HashMap<u32, UnmatchedReason> = result
+    // Why each unmatched feature is unmatched, by feature index.
+    let mut reason_of: Vec<Option<UnmatchedReason>> = vec![None; kps.len()];
+    for (&f, &r) in result
         .unmatched_features
         .iter()
-        .copied()
-        .zip(result.unmatched_reasons.iter().copied())
-        .collect();
+        .zip(&result.unmatched_reasons)
+    {
+        if let Some(slot) = reason_of.get_mut(f as usize) {
+            *slot = Some(r);
+        }
+    }
     let frame_match_rate = rate(matched_feature.iter().filter(|&&m| m).count(), kps.len());
     let frame_seen_rate = rate(seen_point.iter().filter(|&&s| s).count(), projected.len());
 
@@ -411,12 +416,12 @@ fn candidate_regions_in_bands(
         let explained = indices
             .iter()
             .filter(|f| {
-                reason_of.get(f).is_some_and(|r| {
-                    matches!(
-                        r,
+                matches!(
+                    reason_of.get(**f as usize),
+                    Some(Some(
                         UnmatchedReason::Ambiguous | UnmatchedReason::LostConflict
-                    )
-                })
+                    ))
+                )
             })
             .count();
         let explained_share = rate(explained, indices.len());
