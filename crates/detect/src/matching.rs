@@ -238,8 +238,10 @@ fn cell_index(v: f32, n: usize) -> usize {
 /// given in cell units, clamped into a `cols x rows` grid (`cols, rows >= 1`), `None` if it
 /// misses the grid. The same as flooring the four values, then `None` if `hi < 0` or
 /// `lo >= n`, then clamping (`floor(v) < 0` iff `v < 0`, `floor(v) >= n` iff `v >= n` for an
-/// integer n, and [`cell_index`] equals the clamped floor); NaN behaves as the floored form's
-/// 0 does. A test compares the two forms.
+/// integer n, and [`cell_index`] equals the clamped floor); a quiet NaN behaves as the floored
+/// form's 0 does (a signalling NaN may not: on aarch64 the two `hi < 0` tests compile to one
+/// `minnm`, which turns it into a NaN; [`Grid::cell_range`], the only caller, passes finite
+/// values). A test compares the two forms.
 #[inline]
 fn cell_span(v: [f32; 4], cols: usize, rows: usize) -> Option<(usize, usize, usize, usize)> {
     let [lo_x, hi_x, lo_y, hi_y] = v;
@@ -1976,7 +1978,12 @@ mod tests {
             s ^= s << 13;
             s ^= s >> 7;
             s ^= s << 17;
-            vals.push(f32::from_bits((s >> 16) as u32));
+            // Random bits, with signalling NaNs made quiet: no caller passes a non-finite span,
+            // and for signalling NaNs the optimiser's `a < 0 || b < 0` -> `minnm(a, b) < 0`
+            // (aarch64) is not exact (minNum returns NaN for them), so the two forms are
+            // compared on quiet NaNs, the only NaNs arithmetic produces.
+            let v = f32::from_bits((s >> 16) as u32);
+            vals.push(if v.is_nan() { f32::NAN } else { v });
             vals.push(((s >> 40) % 4096) as f32 / 16.0 - 8.0);
         }
         for &v in &vals {
