@@ -466,16 +466,17 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         radius: cfg.second_pass_radius,
         ..cfg.projection.clone()
     };
-    let (proj2, reproj_wall, reproj_cpu) = timed(reps, || {
-        Ok(reproject(
+    let reproject_refined = || {
+        reproject(
             &proj,
             &s.map,
             &s.camera,
             &refined.pose,
             &scaled,
             &second_cfg,
-        )?)
-    })?;
+        )
+    };
+    let (proj2, reproj_wall, reproj_cpu) = timed(reps, || Ok(reproject_refined()?))?;
     if let Ok(stage) = std::env::var("DETECT_BENCH_PROFILE") {
         // Profiling aid (`perf record`): spin on one chain stage, then stop.
         let final_matches = if stage == "regions" {
@@ -509,14 +510,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
                     &corr,
                     &cfg.refine,
                 )?)),
-                "reprojection" => drop(std::hint::black_box(reproject(
-                    &proj,
-                    &s.map,
-                    &s.camera,
-                    &refined.pose,
-                    &scaled,
-                    &second_cfg,
-                )?)),
+                "reprojection" => drop(std::hint::black_box(reproject_refined()?)),
                 "second" => drop(std::hint::black_box(directed_match(
                     &proj2.points,
                     s.map.descriptors(),

@@ -1323,39 +1323,34 @@ impl PointLanes {
         let ro: &[f32; LANES] = self.r2.get(i..i + LANES)?.try_into().ok()?;
         #[cfg(target_arch = "x86_64")]
         {
-            Some(chunk_masks_sse2(xs, ys, rw, ro, x, y))
+            Some(chunk_masks_sse2([xs, ys, rw, ro], x, y))
         }
         #[cfg(not(target_arch = "x86_64"))]
         {
-            Some(chunk_masks_lanes(xs, ys, rw, ro, x, y))
+            Some(chunk_masks_lanes([xs, ys, rw, ro], x, y))
         }
     }
 }
+
+/// One chunk of [`PointLanes`]: x, y, ratio radius² and own radius² of [`LANES`] points.
+type Chunk<'a> = [&'a [f32; LANES]; 4];
 
 /// [`PointLanes::chunk_masks`] as plain loops over the lanes (the form for targets other than
 /// x86-64, and the one the x86-64 form is tested against).
 #[cfg(any(not(target_arch = "x86_64"), test))]
 #[inline(always)]
-fn chunk_masks_lanes(
-    xs: &[f32; LANES],
-    ys: &[f32; LANES],
-    rw: &[f32; LANES],
-    ro: &[f32; LANES],
-    x: f32,
-    y: f32,
-) -> (u32, u32) {
-    {
-        let mut wide = 0u32;
-        let mut own = 0u32;
-        for j in 0..LANES {
-            let dx = x - xs[j];
-            let dy = y - ys[j];
-            let d2 = dx * dx + dy * dy;
-            wide |= u32::from(d2 <= rw[j]) << j;
-            own |= u32::from(d2 <= ro[j]) << j;
-        }
-        (wide, own)
+fn chunk_masks_lanes(chunk: Chunk<'_>, x: f32, y: f32) -> (u32, u32) {
+    let [xs, ys, rw, ro] = chunk;
+    let mut wide = 0u32;
+    let mut own = 0u32;
+    for j in 0..LANES {
+        let dx = x - xs[j];
+        let dy = y - ys[j];
+        let d2 = dx * dx + dy * dy;
+        wide |= u32::from(d2 <= rw[j]) << j;
+        own |= u32::from(d2 <= ro[j]) << j;
     }
+    (wide, own)
 }
 
 /// [`chunk_masks_lanes`] with SSE2 (part of every x86-64 CPU, so no run-time check): the same
@@ -1365,14 +1360,8 @@ fn chunk_masks_lanes(
 #[cfg(target_arch = "x86_64")]
 #[allow(unsafe_code)]
 #[inline(always)]
-fn chunk_masks_sse2(
-    xs: &[f32; LANES],
-    ys: &[f32; LANES],
-    rw: &[f32; LANES],
-    ro: &[f32; LANES],
-    x: f32,
-    y: f32,
-) -> (u32, u32) {
+fn chunk_masks_sse2(chunk: Chunk<'_>, x: f32, y: f32) -> (u32, u32) {
+    let [xs, ys, rw, ro] = chunk;
     use std::arch::x86_64::{
         _mm_add_ps, _mm_cmple_ps, _mm_loadu_ps, _mm_movemask_ps, _mm_mul_ps, _mm_set1_ps,
         _mm_sub_ps,
@@ -1938,9 +1927,9 @@ mod tests {
                     (next() % 2001) as f32 / 100.0,
                 )
             };
-            let want = chunk_masks_lanes(&xs, &ys, &rw, &ro, x, y);
+            let want = chunk_masks_lanes([&xs, &ys, &rw, &ro], x, y);
             assert_eq!(
-                chunk_masks_sse2(&xs, &ys, &rw, &ro, x, y),
+                chunk_masks_sse2([&xs, &ys, &rw, &ro], x, y),
                 want,
                 "trial {trial}"
             );

@@ -766,6 +766,16 @@ mod tests {
         assert_eq!(binomial_llr(0, 10, 0.1, 0.05), 0.0);
     }
 
+    /// A match of feature `f` to map point `f` (projected index `f`), distance 0.
+    fn self_match(f: u32) -> Match {
+        Match {
+            feature_index: f,
+            map_index: f,
+            projected_index: f,
+            distance_sq: 0,
+        }
+    }
+
     fn kp(x: f32, y: f32) -> Keypoint {
         Keypoint {
             x_px: x,
@@ -829,12 +839,7 @@ mod tests {
                 let inside = (200.0..=300.0).contains(&k.x_px) && (200.0..=300.0).contains(&k.y_px);
                 let checker = ((k.x_px as u32 / 10) + (k.y_px as u32 / 10)) % 2 == 1;
                 if inside && checker {
-                    result.matches.push(Match {
-                        feature_index: f,
-                        map_index: f,
-                        projected_index: f,
-                        distance_sq: 0,
-                    });
+                    result.matches.push(self_match(f));
                 } else {
                     keep.push(f);
                     unseen.push(f);
@@ -945,12 +950,7 @@ mod tests {
         for f in 0..n as u32 {
             // The blobs stay unmatched; a third of the rest matches.
             if f >= 240 && next() < 0.33 {
-                result.matches.push(Match {
-                    feature_index: f,
-                    map_index: f,
-                    projected_index: f,
-                    distance_sq: 0,
-                });
+                result.matches.push(self_match(f));
             } else {
                 result.unmatched_features.push(f);
                 result.unmatched_reasons.push(UnmatchedReason::NoCandidate);
