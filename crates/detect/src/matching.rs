@@ -697,14 +697,19 @@ fn validate_config(
 ) -> Result<(), DetectError> {
     cfg.validate()?;
     features.validate()?;
-    if u32::try_from(projected.len()).is_err() {
+    // Results index projected points with u32, and the matcher keeps a flag in the top bit
+    // of its candidates' point indices: at most 2^31 - 1 points (both implementations).
+    if projected.len() > MAX_PROJECTED_POINTS {
         return Err(DetectError::TooMany {
-            what: "projected points",
+            what: "projected points (at most 2^31 - 1)",
             count: projected.len(),
         });
     }
     Ok(())
 }
+
+/// Most projected points one matching run takes (`OWN_FLAG` must stay clear of the indices).
+const MAX_PROJECTED_POINTS: usize = (OWN_FLAG - 1) as usize;
 
 /// Checks that every projected point names an existing map point, and no point twice (one bit
 /// per map point), one point at a time so the check can share a pass with other work.
@@ -1296,7 +1301,6 @@ struct PointLanes {
 
 impl PointLanes {
     /// Copies the fields of `points` (padding: NaN centres, which no circle test accepts).
-    #[inline(always)]
     fn fill(&mut self, points: &[GridPoint]) {
         self.x.clear();
         self.y.clear();
@@ -1407,9 +1411,9 @@ struct GridPoint {
 /// point), in local order, with its own-circle flag (`d2 <= r²`), and their map rows. Returns
 /// whether any of them has the feature inside its own circle.
 ///
-/// Each run of cells is tested [`LANES`] points at a time (a loop the compiler vectorises into
-/// compares and a mask). Every lane's entry is then written, and the write position advances
-/// by the lane's hit bit: a compaction without data-dependent branches.
+/// Each run of cells is tested [`LANES`] points at a time ([`PointLanes::chunk_masks`]). Every
+/// lane's entry is then written, and the write position advances by the lane's hit bit: a
+/// compaction without data-dependent branches.
 #[inline]
 fn gather_candidates(
     grid: &Grid,
