@@ -1013,8 +1013,9 @@ impl Candidates {
 /// It runs the reference's algorithm (the same point grid, the same cell tests, the same
 /// visiting order, so the same candidates, ties and statistics) with three changes that only
 /// affect speed:
-/// * the circle tests of a run of cells are two branch-free loops over contiguous coordinates
-///   (squared pixel distances, which vectorise, then a compaction of the hits);
+/// * the points' centres and squared radii are laid out as arrays in the grid's local order,
+///   and the circle tests of a run of cells take 8 points at a time (SSE2 on x86-64), with a
+///   compaction of the hits that has no data-dependent branches;
 /// * the descriptors are never copied: each feature's candidate descriptors (random rows of
 ///   the map's table) are requested from memory, spread over the loop, while the previous
 ///   feature's distances are computed ([`distances_sq_into_prefetching`]), a two-stage
@@ -1393,7 +1394,10 @@ fn chunk_masks_sse2(chunk: Chunk<'_>, x: f32, y: f32) -> (u32, u32) {
 }
 
 /// One projected point in [`Matcher`]'s grid: centre, squared ratio-circle and own radius,
-/// projected and map index.
+/// projected and map index. Bucketing writes each point's record once, to its scattered slot;
+/// [`PointLanes::fill`] then copies the circle-test fields out sequentially. (Scattering only
+/// the projected index and gathering the fields from the projected list afterwards keeps no
+/// second copy, but its random reads made each pass ~0.25 ms slower on `synthetic50k`.)
 #[derive(Debug, Clone, Copy, Default)]
 struct GridPoint {
     x: f32,

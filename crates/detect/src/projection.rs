@@ -252,10 +252,7 @@ impl RadiusRule {
                     w0[k] = s0;
                     w1[k] = s1;
                 }
-                let dot = |a: &[f64; 6], b: &[f64; 6]| -> f64 {
-                    a.iter().zip(b).map(|(x, y)| x * y).sum()
-                };
-                (dot(&w0, &w0), dot(&w0, &w1), dot(&w1, &w1))
+                (dot6(&w0, &w0), dot6(&w0, &w1), dot6(&w1, &w1))
             }
             CovFactor::Full(m) => {
                 // t_a = Σ b_a, then b_a · t_b.
@@ -270,10 +267,7 @@ impl RadiusRule {
                     t0[i] = s0;
                     t1[i] = s1;
                 }
-                let dot = |a: &[f64; 6], b: &[f64; 6]| -> f64 {
-                    a.iter().zip(b).map(|(x, y)| x * y).sum()
-                };
-                (dot(&b0, &t0), dot(&b0, &t1), dot(&b1, &t1))
+                (dot6(&b0, &t0), dot6(&b0, &t1), dot6(&b1, &t1))
             }
         };
         Matrix2::new(c00 + self.kp_var, c01, c01, c11 + self.kp_var)
@@ -355,6 +349,12 @@ impl RadiusRule {
         self.floor_radius_px(pc, jac)
             .unwrap_or_else(|| self.full_radius_px(pc, jac))
     }
+}
+
+/// `a · b`, summed in index order.
+#[inline]
+fn dot6(a: &[f64; 6], b: &[f64; 6]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 /// Applies a [`RadiusRule`] to a stream of points, and stops trying the floor shortcut once it

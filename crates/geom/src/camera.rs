@@ -494,10 +494,32 @@ impl Camera {
     ) -> Option<(Vector2<f64>, Matrix2x3<f64>)> {
         let (u, v) = normalize(point_in_cam, self.max_radius)?;
         let (ud, vd, j_dist) = distort_with_jacobian(&self.lens, u, v);
-        let px = Vector2::new(self.fx * ud + self.cx, self.fy * vd + self.cy);
-        // diag(fx, fy) * J_dist * d(u, v)/d(x, y, z), with
-        // d(u, v)/d(x, y, z) = [[1/z, 0, -u/z], [0, 1/z, -v/z]], multiplied out.
-        let inv_z = 1.0 / point_in_cam.z;
+        let (px, j) = self.pixel_and_jacobian(ud, vd, &j_dist, u, v, point_in_cam.z);
+        let px = Vector2::new(px[0], px[1]);
+        #[rustfmt::skip]
+        let jac = Matrix2x3::new(
+            j[0], j[1], j[2],
+            j[3], j[4], j[5],
+        );
+        (px.iter().chain(jac.iter()).all(|c| c.is_finite())).then_some((px, jac))
+    }
+
+    /// The pixel of the distorted normalised point `(ud, vd)` and the Jacobian
+    /// `diag(fx, fy) * J_dist * d(u, v)/d(x, y, z)` (row-major), with
+    /// `d(u, v)/d(x, y, z) = [[1/z, 0, -u/z], [0, 1/z, -v/z]]` multiplied out: the last step
+    /// of [`Camera::project_with_jacobian`] and of its lane form.
+    #[inline(always)]
+    fn pixel_and_jacobian(
+        &self,
+        ud: f64,
+        vd: f64,
+        j_dist: &Matrix2<f64>,
+        u: f64,
+        v: f64,
+        z: f64,
+    ) -> ([f64; 2], [f64; 6]) {
+        let px = [self.fx * ud + self.cx, self.fy * vd + self.cy];
+        let inv_z = 1.0 / z;
         let (a, b) = (self.fx * inv_z, self.fy * inv_z);
         let (j00, j01, j10, j11) = (
             j_dist[(0, 0)],
@@ -505,12 +527,15 @@ impl Camera {
             j_dist[(1, 0)],
             j_dist[(1, 1)],
         );
-        #[rustfmt::skip]
-        let jac = Matrix2x3::new(
-            a * j00, a * j01, -a * (j00 * u + j01 * v),
-            b * j10, b * j11, -b * (j10 * u + j11 * v),
-        );
-        (px.iter().chain(jac.iter()).all(|c| c.is_finite())).then_some((px, jac))
+        let jac = [
+            a * j00,
+            a * j01,
+            -a * (j00 * u + j01 * v),
+            b * j10,
+            b * j11,
+            -b * (j10 * u + j11 * v),
+        ];
+        (px, jac)
     }
 
     /// [`Camera::project_with_jacobian`] of `N` points at once, each lane with exactly the
@@ -551,32 +576,14 @@ impl Camera {
             }
             return out;
         };
-        let max_r2 = self.max_radius * self.max_radius;
         for n in 0..N {
             let p = &points_in_cam[n];
-            // `normalize`.
-            let in_domain = p.x.is_finite() && p.y.is_finite() && p.z.is_finite() && p.z > 0.0;
-            let u = p.x / p.z;
-            let v = p.y / p.z;
-            let r2 = u * u + v * v;
-            let in_domain = in_domain && r2.is_finite() && r2 <= max_r2;
+            let (in_domain, u, v, r2) = normalize_lane(p, self.max_radius);
             // `distort::<true>` for a non-rational Brown lens: the same helpers.
             let (s, ds) = brown_radial(k, false, r2);
             let (ud, vd) = brown_colmap_value(u, v, r2, s, p1, p2);
             let j = brown_apply(u, v, s, ds, p1, p2).2;
-            let (j00, j01, j10, j11) = (j[(0, 0)], j[(0, 1)], j[(1, 0)], j[(1, 1)]);
-            // `project_with_jacobian`.
-            let px = [self.fx * ud + self.cx, self.fy * vd + self.cy];
-            let inv_z = 1.0 / p.z;
-            let (a, b) = (self.fx * inv_z, self.fy * inv_z);
-            let jac = [
-                a * j00,
-                a * j01,
-                -a * (j00 * u + j01 * v),
-                b * j10,
-                b * j11,
-                -b * (j10 * u + j11 * v),
-            ];
+            let (px, jac) = self.pixel_and_jacobian(ud, vd, &j, u, v, p.z);
             let finite = px[0].is_finite()
                 && px[1].is_finite()
                 && jac[0].is_finite()
@@ -724,13 +731,25 @@ fn unpack(model: CameraModel, p: &[f64]) -> Option<(f64, f64, f64, f64, Lens)> {
 /// `(x / z, y / z)` if the point is finite, in front of the camera and within `max_radius`.
 #[inline]
 fn normalize(p: &Vector3<f64>, max_radius: f64) -> Option<(f64, f64)> {
-    if !p.x.is_finite() || !p.y.is_finite() || !p.z.is_finite() || p.z <= 0.0 {
-        return None;
-    }
+    let (in_domain, u, v, _) = normalize_lane(p, max_radius);
+    in_domain.then_some((u, v))
+}
+
+/// [`normalize`] without branches: `(in domain, u, v, u² + v²)`, the values computed whether
+/// or not the point is in the domain (finite, `z > 0`, `u² + v²` finite and within
+/// `max_radius²`).
+#[inline(always)]
+fn normalize_lane(p: &Vector3<f64>, max_radius: f64) -> (bool, f64, f64, f64) {
     let u = p.x / p.z;
     let v = p.y / p.z;
     let r2 = u * u + v * v;
-    (r2.is_finite() && r2 <= max_radius * max_radius).then_some((u, v))
+    let in_domain = p.x.is_finite()
+        && p.y.is_finite()
+        && p.z.is_finite()
+        && p.z > 0.0
+        && r2.is_finite()
+        && r2 <= max_radius * max_radius;
+    (in_domain, u, v, r2)
 }
 
 #[inline]
