@@ -16,6 +16,8 @@ pub mod parallax;
 pub mod projection;
 pub mod refine;
 pub mod regions;
+#[cfg(test)]
+mod test_rng;
 
 pub use distance::{Descriptor, Kernel};
 pub use error::DetectError;

@@ -1479,6 +1479,7 @@ fn gather_candidates(
 mod tests {
     use super::*;
     use crate::features::Keypoint;
+    use crate::test_rng::XorShift;
 
     fn kp(x: f32, y: f32) -> Keypoint {
         Keypoint {
@@ -1703,13 +1704,8 @@ mod tests {
     #[test]
     fn results_do_not_depend_on_cell_size() {
         // Pseudo-random scene; compare cell sizes 1, 7, 16, 100.
-        let mut s = 12345u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut rng = XorShift(12345);
+        let mut next = || rng.next_u64();
         let n_map = 400;
         let map: Vec<Descriptor> = (0..n_map)
             .map(|_| std::array::from_fn(|_| (next() % 64) as u8))
@@ -1787,13 +1783,8 @@ mod tests {
         // Random scenes with many ties (descriptors from a 4-letter alphabet), points with
         // zero, small, large, infinite and invalid radii, features off the grid and NaN, and
         // every combination of ratio radius and cell size. The whole MatchResult must agree.
-        let mut s = 0x5EED_u64;
-        let mut next = move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut rng = XorShift(0x5EED);
+        let mut next = move || rng.next_u64();
         let mut matcher = Matcher::new();
         let mut total_matches = 0;
         let mut total_ambiguous = 0;
@@ -1909,13 +1900,8 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn sse2_chunk_masks_equal_the_lane_loops() {
-        let mut s = 99u64;
-        let mut next = || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            s
-        };
+        let mut rng = XorShift(99);
+        let mut next = || rng.next_u64();
         let specials = [f32::NAN, f32::INFINITY, -0.0, 0.0, 1e-30, 3.0];
         let mut hits = 0u32;
         for trial in 0..20_000 {
@@ -1970,11 +1956,9 @@ mod tests {
             1e-45,
             -1e-45,
         ];
-        let mut s = 0x9E37_79B9_u64;
+        let mut rng = XorShift(0x9E37_79B9);
         for _ in 0..100_000 {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
+            let s = rng.next_u64();
             // Random bits, with signalling NaNs made quiet: no caller passes a non-finite span,
             // and for signalling NaNs the optimiser's `a < 0 || b < 0` -> `minnm(a, b) < 0`
             // (aarch64) is not exact (minNum returns NaN for them), so the two forms are

@@ -908,13 +908,8 @@ mod tests {
     /// Random features and projected points (some outside the image, some not finite), a
     /// random match result, and clusters from a few blobs of unmatched features.
     fn random_frame(seed: u64) -> (FrameFeatures, Vec<ProjectedPoint>, MatchResult) {
-        let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        let mut next = move || {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            (state >> 11) as f32 / (1u64 << 53) as f32
-        };
+        let mut rng = crate::test_rng::XorShift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+        let mut next = move || (rng.next_u64() >> 11) as f32 / (1u64 << 53) as f32;
         let mut keypoints = Vec::new();
         for _ in 0..6 {
             let (cx, cy) = (next() * 640.0, next() * 480.0);
