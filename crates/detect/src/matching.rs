@@ -984,10 +984,11 @@ pub fn directed_match_reference(
 struct Candidates {
     /// Feature index (`u32::MAX`: nothing pending).
     feature: u32,
-    /// `packed[..len]` are the candidates; the rest is room for branch-free writes.
+    /// `packed[..len]` are the candidates and `rows[..len]` their map rows; the rest (both
+    /// buffers have the same length) is room for branch-free and whole-chunk writes.
     packed: Vec<u32>,
+    rows: Vec<u32>,
     len: usize,
-    map_rows: Vec<u32>,
 }
 
 /// Top bit of a [`Candidates`] entry: the feature lies inside the point's own circle.
@@ -997,13 +998,30 @@ impl Candidates {
     fn clear(&mut self) {
         self.feature = u32::MAX;
         self.len = 0;
-        self.map_rows.clear();
     }
 
     /// The candidates' packed entries.
     #[inline(always)]
     fn entries(&self) -> &[u32] {
         self.packed.get(..self.len).unwrap_or(&[])
+    }
+
+    /// The candidates' map rows (index-aligned with [`Candidates::entries`]).
+    #[inline(always)]
+    fn map_rows(&self) -> &[u32] {
+        self.rows.get(..self.len).unwrap_or(&[])
+    }
+
+    /// Makes room for `extra` more entries (and rows) after the current ones, so that
+    /// `packed[len..len + extra]` and `rows[len..len + extra]` exist.
+    #[inline(always)]
+    fn reserve_chunks(&mut self, extra: usize) {
+        let need = self.len + extra;
+        if self.packed.len() < need {
+            let n = need.next_power_of_two();
+            self.packed.resize(n, 0);
+            self.rows.resize(n, 0);
+        }
     }
 }
 
@@ -1024,6 +1042,8 @@ impl Candidates {
 ///   once the matcher has seen a frame as large).
 #[derive(Debug, Default)]
 pub struct Matcher {
+    /// How candidates are gathered (the widest form this CPU runs).
+    gather: GatherKernel,
     seen: Vec<u64>,
     radii: Vec<f32>,
     /// The point grid's geometry, cell ranges and per-cell largest radii (its per-point arrays
@@ -1052,7 +1072,10 @@ pub struct Matcher {
 impl Matcher {
     /// A matcher with empty scratch space (it grows to the largest frame seen).
     pub fn new() -> Matcher {
-        Matcher::default()
+        Matcher {
+            gather: GatherKernel::best_available(),
+            ..Matcher::default()
+        }
     }
 
     /// Same as [`directed_match`], reusing this matcher's buffers.
@@ -1192,14 +1215,9 @@ impl Matcher {
                 prefetch_descriptor(q);
             }
             self.gathering.clear();
-            let any_inside = gather_candidates(
-                grid,
-                &self.points,
-                &self.lanes,
-                kp.x_px,
-                kp.y_px,
-                &mut self.gathering,
-            );
+            let any_inside =
+                self.gather
+                    .run(grid, &self.lanes, kp.x_px, kp.y_px, &mut self.gathering);
             // A feature without a candidate inside its own circle is NoCandidate, with no
             // distance computed (as in the reference): it does not enter the pipeline.
             if any_inside {
@@ -1238,9 +1256,9 @@ impl Matcher {
         distances_sq_into_prefetching(
             q,
             map_descriptors,
-            &c.map_rows,
+            c.map_rows(),
             &mut self.dists,
-            &self.pending.map_rows,
+            self.pending.map_rows(),
         );
         // `BestTwo::push` and the first strict minimum inside the own circles, without
         // data-dependent branches: candidates ranked by `(distance << 32) | position`, which
@@ -1298,6 +1316,8 @@ struct PointLanes {
     y: Vec<f32>,
     r2w: Vec<f32>,
     r2: Vec<f32>,
+    /// Map index (descriptor row); padding `u32::MAX`.
+    m: Vec<u32>,
 }
 
 impl PointLanes {
@@ -1307,13 +1327,22 @@ impl PointLanes {
         self.y.clear();
         self.r2w.clear();
         self.r2.clear();
+        self.m.clear();
+        // Room for the padding too: growing afterwards would copy each array.
+        let n = points.len() + LANES;
+        for v in [&mut self.x, &mut self.y, &mut self.r2w, &mut self.r2] {
+            v.reserve(n);
+        }
+        self.m.reserve(n);
         self.x.extend(points.iter().map(|p| p.x));
         self.y.extend(points.iter().map(|p| p.y));
         self.r2w.extend(points.iter().map(|p| p.r2w));
         self.r2.extend(points.iter().map(|p| p.r2));
+        self.m.extend(points.iter().map(|p| p.map_index));
         for v in [&mut self.x, &mut self.y, &mut self.r2w, &mut self.r2] {
             v.extend(std::iter::repeat_n(f32::NAN, LANES));
         }
+        self.m.extend(std::iter::repeat_n(u32::MAX, LANES));
     }
 
     /// Bit masks of the chunk of [`LANES`] points starting at local index `i`: bit j of the
@@ -1421,7 +1450,6 @@ struct GridPoint {
 #[inline]
 fn gather_candidates(
     grid: &Grid,
-    points: &[GridPoint],
     lanes: &PointLanes,
     x: f32,
     y: f32,
@@ -1430,10 +1458,8 @@ fn gather_candidates(
     let mut inside = 0u32;
     grid.for_each_candidate_range(x, y, |a, b| {
         let chunks = (b - a).div_ceil(LANES);
+        out.reserve_chunks(chunks * LANES);
         let need = out.len + chunks * LANES;
-        if out.packed.len() < need {
-            out.packed.resize(need.next_power_of_two(), 0);
-        }
         let Some(dst) = out.packed.get_mut(out.len..need) else {
             return;
         };
@@ -1461,17 +1487,181 @@ fn gather_candidates(
         out.len += n;
     });
     let Candidates {
-        packed,
-        len,
-        map_rows,
-        ..
+        packed, rows, len, ..
     } = out;
-    for &e in packed.get(..*len).unwrap_or(&[]) {
-        let row = points
+    for (&e, row) in packed.iter().zip(rows.iter_mut()).take(*len) {
+        *row = lanes
+            .m
             .get((e & !OWN_FLAG) as usize)
-            .map_or(u32::MAX, |p| p.map_index);
-        map_rows.push(row);
+            .copied()
+            .unwrap_or(u32::MAX);
     }
+    inside != 0
+}
+
+/// Which form of [`gather_candidates`] a [`Matcher`] runs; every form gives the same
+/// candidates, rows and answer.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+enum GatherKernel {
+    /// [`gather_candidates`] (portable; SSE2 circle tests on x86-64).
+    #[default]
+    Portable,
+    /// [`gather_candidates_avx2`] (x86-64 with AVX2 and POPCNT, checked at run time).
+    #[cfg(target_arch = "x86_64")]
+    Avx2,
+}
+
+impl GatherKernel {
+    /// The widest form this CPU runs.
+    fn best_available() -> GatherKernel {
+        #[cfg(target_arch = "x86_64")]
+        {
+            static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+            if *AVX2.get_or_init(|| {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("popcnt")
+            }) {
+                return GatherKernel::Avx2;
+            }
+        }
+        GatherKernel::Portable
+    }
+
+    /// Every form this CPU runs (for the tests).
+    #[cfg(test)]
+    fn available() -> Vec<GatherKernel> {
+        let mut v = vec![GatherKernel::Portable];
+        if GatherKernel::best_available() != GatherKernel::Portable {
+            v.push(GatherKernel::best_available());
+        }
+        v
+    }
+
+    /// [`gather_candidates`] in this form.
+    #[inline(always)]
+    #[allow(unsafe_code)]
+    fn run(self, grid: &Grid, lanes: &PointLanes, x: f32, y: f32, out: &mut Candidates) -> bool {
+        match self {
+            GatherKernel::Portable => gather_candidates(grid, lanes, x, y, out),
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `Avx2` is only chosen (`best_available`) when the CPU has AVX2 and POPCNT.
+            GatherKernel::Avx2 => unsafe { gather_candidates_avx2(grid, lanes, x, y, out) },
+        }
+    }
+}
+
+/// For each 8-bit hit mask, the lanes of its set bits in ascending order (then zeros): the
+/// lane selector that moves a chunk's hits to its front ("left-packing").
+#[cfg(target_arch = "x86_64")]
+const LEFT_PACK: [[u8; 8]; 256] = {
+    let mut t = [[0u8; 8]; 256];
+    let mut m = 0;
+    while m < 256 {
+        let (mut j, mut n) = (0, 0);
+        while j < 8 {
+            if m >> j & 1 == 1 {
+                t[m][n] = j as u8;
+                n += 1;
+            }
+            j += 1;
+        }
+        m += 1;
+    }
+    t
+};
+
+/// [`gather_candidates`] with AVX2: each chunk's eight circle tests in one 8-wide vector (the
+/// same IEEE operations per lane: subtract, two multiplies, add, `<=` false for NaN), and its
+/// hits, entries and map rows moved to the front by one lane permutation each
+/// ([`LEFT_PACK`]) and stored as whole chunks; the write position advances by the number of
+/// hits. Same candidates, rows and answer as [`gather_candidates`].
+///
+/// # Safety
+/// The CPU must support AVX2 and POPCNT.
+#[cfg(target_arch = "x86_64")]
+#[allow(unsafe_code)]
+#[target_feature(enable = "avx2,popcnt")]
+unsafe fn gather_candidates_avx2(
+    grid: &Grid,
+    lanes: &PointLanes,
+    x: f32,
+    y: f32,
+    out: &mut Candidates,
+) -> bool {
+    use std::arch::x86_64::{
+        _mm256_add_epi32, _mm256_add_ps, _mm256_and_si256, _mm256_castps_si256, _mm256_cmp_ps,
+        _mm256_cvtepu8_epi32, _mm256_loadu_ps, _mm256_loadu_si256, _mm256_movemask_ps,
+        _mm256_mul_ps, _mm256_or_si256, _mm256_permutevar8x32_epi32, _mm256_set1_epi32,
+        _mm256_set1_ps, _mm256_setr_epi32, _mm256_storeu_si256, _mm256_sub_ps, _mm_loadl_epi64,
+        _CMP_LE_OQ,
+    };
+    let mut inside = 0u32;
+    let fx = _mm256_set1_ps(x);
+    let fy = _mm256_set1_ps(y);
+    let iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let own_bit = _mm256_set1_epi32(OWN_FLAG as i32);
+    grid.for_each_candidate_range(x, y, |a, b| {
+        let chunks = (b - a).div_ceil(LANES);
+        out.reserve_chunks(chunks * LANES);
+        let need = out.len + chunks * LANES;
+        let (Some(dst), Some(rows)) = (
+            out.packed.get_mut(out.len..need),
+            out.rows.get_mut(out.len..need),
+        ) else {
+            return;
+        };
+        let mut n = 0usize;
+        for c in 0..chunks {
+            let i = a + c * LANES;
+            let (Some(xs), Some(ys), Some(rw), Some(ro), Some(ms)) = (
+                lanes.x.get(i..i + LANES),
+                lanes.y.get(i..i + LANES),
+                lanes.r2w.get(i..i + LANES),
+                lanes.r2.get(i..i + LANES),
+                lanes.m.get(i..i + LANES),
+            ) else {
+                break;
+            };
+            // `n <= c * LANES`, so `n + LANES <= chunks * LANES = dst.len() = rows.len()`.
+            let (Some(d), Some(r)) = (dst.get_mut(n..n + LANES), rows.get_mut(n..n + LANES)) else {
+                break;
+            };
+            let left = b - i;
+            let valid = if left >= LANES {
+                u32::MAX
+            } else {
+                (1u32 << left) - 1
+            };
+            // SAFETY: every pointer read or written is the start of a slice of LANES (8)
+            // elements of 4 bytes checked just above (`get`/`get_mut`), so each unaligned
+            // 32-byte load or store stays inside it; `LEFT_PACK[hits]` is 8 bytes, the size of
+            // `_mm_loadl_epi64`'s read. AVX2 is enabled on this function, whose callers
+            // guarantee the CPU has it.
+            unsafe {
+                let dx = _mm256_sub_ps(fx, _mm256_loadu_ps(xs.as_ptr()));
+                let dy = _mm256_sub_ps(fy, _mm256_loadu_ps(ys.as_ptr()));
+                let d2 = _mm256_add_ps(_mm256_mul_ps(dx, dx), _mm256_mul_ps(dy, dy));
+                let wide_v = _mm256_cmp_ps::<_CMP_LE_OQ>(d2, _mm256_loadu_ps(rw.as_ptr()));
+                let own_v = _mm256_cmp_ps::<_CMP_LE_OQ>(d2, _mm256_loadu_ps(ro.as_ptr()));
+                let hits = _mm256_movemask_ps(wide_v) as u32 & valid;
+                inside |= _mm256_movemask_ps(own_v) as u32 & hits;
+                let entries = _mm256_or_si256(
+                    _mm256_add_epi32(_mm256_set1_epi32(i as i32), iota),
+                    _mm256_and_si256(_mm256_castps_si256(own_v), own_bit),
+                );
+                let sel = LEFT_PACK.get(hits as usize).unwrap_or(&[0; 8]);
+                let perm = _mm256_cvtepu8_epi32(_mm_loadl_epi64(sel.as_ptr().cast()));
+                _mm256_storeu_si256(
+                    d.as_mut_ptr().cast(),
+                    _mm256_permutevar8x32_epi32(entries, perm),
+                );
+                let m = _mm256_loadu_si256(ms.as_ptr().cast());
+                _mm256_storeu_si256(r.as_mut_ptr().cast(), _mm256_permutevar8x32_epi32(m, perm));
+                n += hits.count_ones() as usize;
+            }
+        }
+        out.len += n;
+    });
     inside != 0
 }
 
@@ -1785,7 +1975,14 @@ mod tests {
         // every combination of ratio radius and cell size. The whole MatchResult must agree.
         let mut rng = XorShift(0x5EED);
         let mut next = move || rng.next_u64();
-        let mut matcher = Matcher::new();
+        // One matcher per gather form this CPU runs.
+        let mut matchers: Vec<Matcher> = GatherKernel::available()
+            .into_iter()
+            .map(|gather| Matcher {
+                gather,
+                ..Matcher::default()
+            })
+            .collect();
         let mut total_matches = 0;
         let mut total_ambiguous = 0;
         for trial in 0..60 {
@@ -1872,11 +2069,14 @@ mod tests {
                         ..MatchConfig::default()
                     };
                     let want = directed_match_reference(&proj, &map, &f, &c).expect("valid");
-                    let got = matcher.run(&proj, &map, &f, &c).expect("valid");
-                    assert_eq!(
-                        got, want,
-                        "trial {trial}, ratio radius {ratio_radius_px}, cell {cell_size_px}"
-                    );
+                    for matcher in &mut matchers {
+                        let got = matcher.run(&proj, &map, &f, &c).expect("valid");
+                        assert_eq!(
+                            got, want,
+                            "trial {trial}, ratio radius {ratio_radius_px}, cell {cell_size_px}, {:?}",
+                            matcher.gather
+                        );
+                    }
                     assert_eq!(directed_match(&proj, &map, &f, &c).expect("valid"), want);
                     total_matches += want.matches.len();
                     total_ambiguous += want
@@ -1895,6 +2095,65 @@ mod tests {
             total_ambiguous > 1000,
             "and ties / ambiguity: {total_ambiguous}"
         );
+    }
+
+    #[test]
+    fn every_gather_form_gives_the_same_candidates() {
+        // Points on a grid of mixed radii (some exactly on a feature's circle), features on
+        // and between them and at special positions; each form's entries, rows and answer
+        // are compared with the portable one's.
+        let mut rng = XorShift(7);
+        let mut next = || rng.next_u64();
+        let mut proj = Vec::new();
+        for i in 0..3000u32 {
+            let (x, y) = ((next() % 4000) as f32 / 10.0, (next() % 3000) as f32 / 10.0);
+            let r = match next() % 6 {
+                0 => 0.0,
+                1 => 4.0,
+                2 => f32::NAN,
+                _ => (next() % 2000) as f32 / 100.0,
+            };
+            proj.push(pp(i, x.round(), y.round(), r));
+        }
+        let map: Vec<Descriptor> = (0..3000).map(|i| [(i % 251) as u8; 128]).collect();
+        let f = features(&[(10.0, 10.0)], &[[0u8; 128]]);
+        let mut matcher = Matcher::new();
+        matcher.run(&proj, &map, &f, &cfg()).expect("valid");
+        let grid = matcher.grid.as_ref().expect("grid");
+        let mut probes: Vec<(f32, f32)> = vec![
+            (f32::NAN, 5.0),
+            (5.0, f32::INFINITY),
+            (-1e9, 3.0),
+            (0.0, 0.0),
+            (400.0, 300.0),
+        ];
+        for _ in 0..3000 {
+            let (x, y) = (
+                (next() % 4200) as f32 / 10.0 - 10.0,
+                (next() % 3200) as f32 / 10.0 - 10.0,
+            );
+            probes.push(if next() % 3 == 0 {
+                (x.round(), y.round())
+            } else {
+                (x, y)
+            });
+        }
+        let mut compared = 0;
+        for kernel in GatherKernel::available() {
+            for &(x, y) in &probes {
+                let mut want = Candidates::default();
+                let mut got = Candidates::default();
+                want.clear();
+                got.clear();
+                let a = GatherKernel::Portable.run(grid, &matcher.lanes, x, y, &mut want);
+                let b = kernel.run(grid, &matcher.lanes, x, y, &mut got);
+                assert_eq!(a, b, "{kernel:?} at ({x}, {y})");
+                assert_eq!(got.entries(), want.entries(), "{kernel:?} at ({x}, {y})");
+                assert_eq!(got.map_rows(), want.map_rows(), "{kernel:?} at ({x}, {y})");
+                compared += want.entries().len();
+            }
+        }
+        assert!(compared > 10_000, "{compared}");
     }
 
     #[cfg(target_arch = "x86_64")]
