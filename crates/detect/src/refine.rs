@@ -21,7 +21,7 @@ use mapdelta_geom::pose::{Camera as CameraFrame, Pose, World};
 use nalgebra::{Matrix2x3, Matrix6, UnitQuaternion, Vector2, Vector3, Vector6};
 
 use crate::error::DetectError;
-use crate::projection::{skew, PoseCovariance};
+use crate::projection::PoseCovariance;
 
 /// Anything that projects camera-frame points to pixels with a Jacobian (the camera models of
 /// `mapdelta-geom` implement it).
@@ -263,8 +263,9 @@ fn normal_equations<C: CameraProjection>(
     corr: &[Correspondence],
     idx: impl Iterator<Item = usize>,
 ) -> (Matrix6<f64>, Vector6<f64>, f64, usize) {
-    let mut h = Matrix6::zeros();
-    let mut g = Vector6::zeros();
+    // H's upper triangle, row-major (21 entries), and g.
+    let mut hu = [0.0f64; 21];
+    let mut g = [0.0f64; 6];
     let mut sse = 0.0;
     let mut n = 0;
     for i in idx {
@@ -274,18 +275,43 @@ fn normal_equations<C: CameraProjection>(
             continue;
         };
         let r = c.pixel_px - px;
-        let mut a = nalgebra::Matrix3x6::zeros();
-        a.fixed_view_mut::<3, 3>(0, 0)
-            .copy_from(&nalgebra::Matrix3::identity());
-        a.fixed_view_mut::<3, 3>(0, 3).copy_from(&(-skew(&p)));
-        let j = jp * a;
-        h += j.transpose() * j;
-        g += j.transpose() * r;
+        // Row a of J = Jp [I | -[p]x] is (jp_a, p x jp_a).
+        for (a, ra) in [(0usize, r.x), (1, r.y)] {
+            let (jx, jy, jz) = (jp[(a, 0)], jp[(a, 1)], jp[(a, 2)]);
+            let row = [
+                jx,
+                jy,
+                jz,
+                p.y * jz - p.z * jy,
+                p.z * jx - p.x * jz,
+                p.x * jy - p.y * jx,
+            ];
+            let mut k = 0;
+            for (u, &ru) in row.iter().enumerate() {
+                for &rv in &row[u..] {
+                    hu[k] += ru * rv;
+                    k += 1;
+                }
+                g[u] += ru * ra;
+            }
+        }
         sse += r.norm_squared();
         n += 1;
     }
-    (h, g, sse, n)
+    let mut h = Matrix6::zeros();
+    let mut k = 0;
+    for u in 0..6 {
+        for v in u..6 {
+            h[(u, v)] = hu[k];
+            h[(v, u)] = hu[k];
+            k += 1;
+        }
+    }
+    (h, Vector6::from(g), sse, n)
 }
+
+/// Norm of the pose step (metres and radians) below which Levenberg-Marquardt stops.
+const LM_MIN_STEP: f64 = 1e-9;
 
 /// Levenberg-Marquardt over the correspondences `idx`, from `start`.
 fn levenberg_marquardt<C: CameraProjection>(
@@ -304,15 +330,18 @@ fn levenberg_marquardt<C: CameraProjection>(
             damped[(k, k)] += lambda * (h[(k, k)] + 1e-9);
         }
         let step = damped.cholesky()?.solve(&g);
+        // Converged: a step this small (a nanometre, a nanoradian: 1e-6 px at 1000 px focal
+        // length and 1 km) changes nothing a pixel can show; evaluating it would only meet
+        // rounding, and a rejected one would go on raising λ.
+        if step.norm() < LM_MIN_STEP {
+            break;
+        }
         let candidate = perturb_left(&pose, &step);
         let (h2, g2, sse2, n2) = normal_equations(camera, &candidate, corr, idx.iter().copied());
         if n2 == idx.len() && sse2 <= sse {
             pose = candidate;
             (h, g, sse) = (h2, g2, sse2);
             lambda = (lambda * 0.3).max(1e-9);
-            if step.norm() < 1e-10 {
-                break;
-            }
         } else {
             lambda *= 10.0;
             if lambda > 1e8 {
