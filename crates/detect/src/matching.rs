@@ -1040,7 +1040,7 @@ impl Candidates {
 ///   software pipeline that hides much of the memory latency;
 /// * every buffer, the point grid's included, is kept across calls (no allocation per frame
 ///   once the matcher has seen a frame as large).
-#[derive(Debug, Default)]
+#[derive(Debug)]
 pub struct Matcher {
     /// How candidates are gathered (the widest form this CPU runs).
     gather: GatherKernel,
@@ -1069,12 +1069,34 @@ pub struct Matcher {
     owner: Vec<(u32, u32)>,
 }
 
+impl Default for Matcher {
+    /// [`Matcher::new`].
+    fn default() -> Matcher {
+        Matcher::new()
+    }
+}
+
 impl Matcher {
-    /// A matcher with empty scratch space (it grows to the largest frame seen).
+    /// A matcher with empty scratch space (it grows to the largest frame seen), gathering
+    /// candidates with the widest form this CPU runs.
     pub fn new() -> Matcher {
         Matcher {
             gather: GatherKernel::best_available(),
-            ..Matcher::default()
+            seen: Vec::new(),
+            radii: Vec::new(),
+            grid: None,
+            points: Vec::new(),
+            lanes: PointLanes::default(),
+            cells: Vec::new(),
+            next_slot: Vec::new(),
+            keyed: Vec::new(),
+            order: Vec::new(),
+            counts: Vec::new(),
+            gathering: Candidates::default(),
+            pending: Candidates::default(),
+            dists: Vec::new(),
+            candidate: Vec::new(),
+            owner: Vec::new(),
         }
     }
 
@@ -1501,10 +1523,9 @@ fn gather_candidates(
 
 /// Which form of [`gather_candidates`] a [`Matcher`] runs; every form gives the same
 /// candidates, rows and answer.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum GatherKernel {
     /// [`gather_candidates`] (portable; SSE2 circle tests on x86-64).
-    #[default]
     Portable,
     /// [`gather_candidates_avx2`] (x86-64 with AVX2 and POPCNT, checked at run time).
     #[cfg(target_arch = "x86_64")]
