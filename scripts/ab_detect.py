@@ -7,7 +7,9 @@ Each round runs every binary once (`BIN OUTDIR 7 synthetic`: 7 repetitions per s
 thread-CPU time), in a fresh random order each round, so that a change in machine load hits all
 of them alike. Prints,
 per chain stage, the median over the rounds and (in brackets) the best round, milliseconds;
-the sum of the stages without refinement; and `detect_frame` as one call (refinement included).
+the sum of the stages without refinement; and the whole chain as one call (refinement
+included): `FrameDetector::detect` with its scratch space kept from call to call, as the service
+runs it, and `detect_frame` (fresh scratch space each call; binaries that measure it).
 With `--all`, the chimney leave-one-out scenarios too, one table per scenario.
 
 Build a binary of another revision with, e.g.:
@@ -64,17 +66,29 @@ def main():
                     per.setdefault("detect_frame (whole chain)", []).append(
                         sc["stage_us"]["chain"]["cpu"] / 1e3
                     )
+                    fresh = sc["stage_us"].get("chain_fresh")
+                    if fresh:
+                        per.setdefault("  with fresh scratch space", []).append(
+                            fresh["cpu"] / 1e3
+                        )
     keys = ["projection", "first_match_subset", "reprojection", "second_match", "regions"]
     for scenario, per in res.items():
         print(f"== {scenario}")
         print("stage".ljust(30), *[os.path.basename(b)[:18].rjust(20) for b in bins])
-        for name in STAGES + ["sum (proj+match+regions)", "detect_frame (whole chain)"]:
+        for name in STAGES + [
+            "sum (proj+match+regions)",
+            "detect_frame (whole chain)",
+            "  with fresh scratch space",
+        ]:
             cells = []
             for b in bins:
                 if name.startswith("sum"):
                     v = [sum(x) for x in zip(*[per[b][k] for k in keys])]
-                else:
+                elif name in per[b]:
                     v = per[b][name]
+                else:
+                    cells.append("-".rjust(20))
+                    continue
                 cells.append(f"{statistics.median(v):7.2f} ({min(v):6.2f})".rjust(20))
             print(name.ljust(30), *cells)
 

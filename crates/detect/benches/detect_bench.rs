@@ -1,7 +1,8 @@
 //! Detection-core benchmark (run by `scripts/bench_detect.py`, which adds the OpenCV FLANN
 //! side on the same data).
 //!
-//! `cargo bench -p mapdelta-detect --bench detect_bench -- OUT_DIR [REPS [synthetic]]`
+//! `cargo bench -p mapdelta-detect --bench detect_bench -- OUT_DIR [REPS [SCENARIO]]` (SCENARIO:
+//! one of the names below; default all)
 //!
 //! Writes to OUT_DIR, per scenario `<name>`: `<name>_map.u8` (N x 128 map descriptors),
 //! `<name>_feat.u8` (M x 128 frame descriptors), `<name>_truth.i32` (M: true map index or -1),
@@ -19,8 +20,8 @@
 //! Timings are single-threaded, median over REPS runs (default 21), as wall clock and as the
 //! thread's CPU time (the machine is shared; CPU time is what the drone's core would spend).
 //!
-//! `DETECT_BENCH_PROFILE=projection|first|refinement|reprojection|second|regions` spins on
-//! one stage of the first scenario (for `perf record`) and stops with an error.
+//! `DETECT_BENCH_PROFILE=projection|first|refinement|reprojection|second|regions|chain` spins on
+//! one stage of the first scenario run (for `perf record`) and stops with an error.
 
 use std::collections::HashMap;
 use std::io::Write;
@@ -29,10 +30,11 @@ use std::time::Instant;
 
 use mapdelta_colmap::{read_model, Database, Reconstruction};
 use mapdelta_detect::distance::{best_two_with, distance_sq_with, Kernel};
-use mapdelta_detect::frame::{detect_frame, FrameConfig};
+use mapdelta_detect::frame::{detect_frame, FirstPassPlan, FrameConfig, FrameDetector};
 use mapdelta_detect::matching::{directed_match, directed_match_reference, MatchConfig};
 use mapdelta_detect::projection::{
-    project_map_with_covariance, reproject, PoseCovariance, PoseUncertainty, ProjectionConfig,
+    project_map_in_windows, project_map_with_covariance, reproject, PoseCovariance,
+    PoseUncertainty, ProjectedPoint, ProjectionConfig,
 };
 use mapdelta_detect::refine::{perturb_left, refine_pose, CamFromWorld, Correspondence};
 use mapdelta_detect::regions::change_regions;
@@ -415,7 +417,13 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
             &cfg.regions,
         )?)
     })?;
+    // The chain as the service runs it (one detector, its scratch space kept from frame to
+    // frame), and with fresh scratch space each time (`detect_frame`).
+    let mut detector = FrameDetector::new();
     let (_, chain_wall, chain_cpu) = timed(reps, || {
+        Ok(detector.detect(&s.map, &s.camera, &s.reported, &unc, &s.features, &cfg)?)
+    })?;
+    let (_, fresh_wall, fresh_cpu) = timed(reps, || {
         Ok(detect_frame(
             &s.map,
             &s.camera,
@@ -426,18 +434,39 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         )?)
     })?;
     // The chain's stages one by one (same code path as detect_frame), thread-CPU time.
-    let stride = s
-        .features
-        .len()
-        .div_ceil(cfg.first_pass_max_features.max(1));
-    let sub_idx: Vec<usize> = (0..s.features.len()).step_by(stride.max(1)).collect();
+    let plan =
+        FirstPassPlan::for_frame(&s.camera, &s.features, &cfg).ok_or("no first-pass plan")?;
     let sub = FrameFeatures {
-        keypoints: sub_idx.iter().map(|&i| s.features.keypoints[i]).collect(),
-        descriptors: sub_idx.iter().map(|&i| s.features.descriptors[i]).collect(),
+        keypoints: plan
+            .features
+            .iter()
+            .map(|&i| s.features.keypoints[i as usize])
+            .collect(),
+        descriptors: plan
+            .features
+            .iter()
+            .map(|&i| s.features.descriptors[i as usize])
+            .collect(),
     };
+    let (proj_w, projw_wall, projw_cpu) = timed(reps, || {
+        Ok(project_map_in_windows(
+            &s.map,
+            &s.camera,
+            &s.reported,
+            &cov,
+            &cfg.projection,
+            &plan.searched_px,
+        )?)
+    })?;
+    let searched: Vec<ProjectedPoint> = proj_w
+        .points
+        .iter()
+        .filter(|p| !p.radius_px.is_nan())
+        .copied()
+        .collect();
     let (sub_matches, sub_wall, sub_cpu) = timed(reps, || {
         Ok(directed_match(
-            &proj.points,
+            &searched,
             s.map.descriptors(),
             &sub,
             &cfg.matching,
@@ -468,7 +497,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
     };
     let reproject_refined = || {
         reproject(
-            &proj,
+            &proj_w,
             &s.map,
             &s.camera,
             &refined.pose,
@@ -491,15 +520,16 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         };
         for _ in 0..300 {
             match stage.as_str() {
-                "projection" => drop(std::hint::black_box(project_map_with_covariance(
+                "projection" => drop(std::hint::black_box(project_map_in_windows(
                     &s.map,
                     &s.camera,
                     &s.reported,
                     &cov,
                     &cfg.projection,
+                    &plan.searched_px,
                 )?)),
                 "first" => drop(std::hint::black_box(directed_match(
-                    &proj.points,
+                    &searched,
                     s.map.descriptors(),
                     &sub,
                     &cfg.matching,
@@ -511,6 +541,14 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
                     &cfg.refine,
                 )?)),
                 "reprojection" => drop(std::hint::black_box(reproject_refined()?)),
+                "chain" => drop(std::hint::black_box(detector.detect(
+                    &s.map,
+                    &s.camera,
+                    &s.reported,
+                    &unc,
+                    &s.features,
+                    &cfg,
+                )?)),
                 "second" => drop(std::hint::black_box(directed_match(
                     &proj2.points,
                     s.map.descriptors(),
@@ -528,7 +566,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
                         )?))
                     }
                 }
-                other => return Err(format!("DETECT_BENCH_PROFILE={other}: expected projection, first, refinement, reprojection, second or regions").into()),
+                other => return Err(format!("DETECT_BENCH_PROFILE={other}: expected projection, first, refinement, reprojection, second, regions or chain").into()),
             }
         }
         return Err("profiling run".into());
@@ -544,7 +582,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
     // The straightforward implementation on the same two passes: same result, and its time.
     let (sub_ref, sub_ref_wall, sub_ref_cpu) = timed(reps, || {
         Ok(directed_match_reference(
-            &proj.points,
+            &searched,
             s.map.descriptors(),
             &sub,
             &cfg.matching,
@@ -561,6 +599,22 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
     if sub_ref != sub_matches || second_ref != second {
         return Err(format!("{}: optimised matching differs from the reference", s.name).into());
     }
+    // The planned first pass (points near the windows) pairs exactly as a pass over every point.
+    let pairs = |points: &[ProjectedPoint], r: &mapdelta_detect::matching::MatchResult| {
+        r.matches
+            .iter()
+            .map(|m| {
+                (
+                    m.feature_index,
+                    points[m.projected_index as usize].map_index,
+                )
+            })
+            .collect::<Vec<_>>()
+    };
+    let every = directed_match(&proj.points, s.map.descriptors(), &sub, &cfg.matching)?;
+    if pairs(&searched, &sub_matches) != pairs(&proj.points, &every) {
+        return Err(format!("{}: the planned first pass differs from a full one", s.name).into());
+    }
     let (_, regions2_wall, regions2_cpu) = timed(reps, || {
         Ok(change_regions(
             &s.features,
@@ -571,7 +625,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         )?)
     })?;
     let stages = serde_json::json!({
-        "projection": {"wall": proj_wall, "cpu": proj_cpu},
+        "projection": {"wall": projw_wall, "cpu": projw_cpu, "with_radius": searched.len()},
         "first_match_subset": {"wall": sub_wall, "cpu": sub_cpu, "features": sub.len(), "distances": sub_matches.stats.distances_computed},
         "refinement": {"wall": refine_wall, "cpu": refine_cpu},
         "reprojection": {"wall": reproj_wall, "cpu": reproj_cpu},
@@ -633,6 +687,9 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         "matches_final": det.matches.matches.len(),
         "second_pass": det.second_pass,
         "refine_outcome": r.map(|r| format!("{:?}", r.outcome)),
+        "refine_hypotheses": r.map(|r| r.hypotheses),
+        "refine_inliers": r.map(|r| r.inliers.len()),
+        "first_pass_matches": det.first_pass_matches,
         "pose_error_reported": [dc0, da0],
         "pose_error_final": [dc1, da1],
         "regions": det.regions.len(),
@@ -642,6 +699,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
             "matching": {"wall": match_wall, "cpu": match_cpu},
             "regions_first_pass": {"wall": regions_wall, "cpu": regions_cpu},
             "chain": {"wall": chain_wall, "cpu": chain_cpu},
+            "chain_fresh": {"wall": fresh_wall, "cpu": fresh_cpu},
         },
         "median_us": {
             "projection": median_us(t_proj),
@@ -706,12 +764,22 @@ fn main() -> Result<(), BoxError> {
     )?;
     let pool = real_descriptor_pool(&recon, &db, &full_input.descriptors)?;
     let mut results = Vec::new();
+    // A third argument picks one scenario: `synthetic` or `chimney_5|22|41`.
     let only = args.get(2).cloned().unwrap_or_default();
-    let mut scenarios = vec![synthetic(&pool, &camera)?];
-    if only != "synthetic" {
-        for id in [5u32, 22, 41] {
+    let mut scenarios = Vec::new();
+    if only.is_empty() || only == "synthetic" {
+        scenarios.push(synthetic(&pool, &camera)?);
+    }
+    for id in [5u32, 22, 41] {
+        if only.is_empty() || only == format!("chimney_{id}") {
             scenarios.push(chimney(&recon, &db, &camera, id)?);
         }
+    }
+    if scenarios.is_empty() {
+        return Err(format!(
+            "unknown scenario {only:?}: synthetic, chimney_5, chimney_22 or chimney_41"
+        )
+        .into());
     }
     for s in &scenarios {
         let r = run(s, &out, reps)?;

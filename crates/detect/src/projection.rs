@@ -29,7 +29,8 @@ pub struct ProjectedPoint {
     pub pixel_px: [f32; 2],
     /// Depth along the optical axis (camera z), metres.
     pub depth_m: f32,
-    /// Search radius around `pixel_px`, pixels.
+    /// Search radius around `pixel_px`, pixels. NaN when no radius was computed (outside the
+    /// windows of [`project_map_in_windows`]): matching then never pairs the point.
     pub radius_px: f32,
 }
 
@@ -127,34 +128,15 @@ fn pixel_covariance_blocks(
     jac * s_pc * jac.transpose() + Matrix2::identity() * kp_var
 }
 
-/// Upper bound on the spectral norm of a 3x3 matrix: `sqrt(‖M‖₁ ‖M‖∞)` (exact for diagonal
-/// matrices, no symmetry assumed).
-fn spectral_norm_bound(m: &Matrix3<f64>) -> f64 {
-    let col = (0..3)
-        .map(|j| (0..3).map(|i| m[(i, j)].abs()).sum::<f64>())
-        .fold(0.0, f64::max);
-    let row = (0..3)
-        .map(|i| (0..3).map(|j| m[(i, j)].abs()).sum::<f64>())
-        .fold(0.0, f64::max);
-    (col * row).sqrt()
-}
-
-/// The search radius of a point from its camera-frame position and projection Jacobian, with a
-/// shortcut for points whose radius is provably at the floor (most of the second pass): there
-/// the 2x2 pixel covariance is not computed.
-///
-/// The bound: `λ_max(J Σ_pc Jᵀ) <= ‖J‖_F² ‖Σ_pc‖₂` and, with `Σ_pc = Σtt - Σtω[p]×ᵀ - [p]×Σωt +
-/// [p]×Σωω[p]×ᵀ` and `‖[p]×‖₂ = |p|`, `‖Σ_pc‖₂ <= a + 2 b |p| + c |p|²` (a, b, c: bounds on the
-/// blocks' spectral norms). If `k² (bound + σ_kp²)`, with a relative margin of 1e-6 (far above
-/// the rounding of either computation), is below the floor², the full computation would return
-/// the floor too, so the result is identical.
+/// The search radius of a point from its camera-frame position and projection Jacobian.
 struct RadiusRule {
     mode: RadiusMode,
     kp_var: f64,
     /// How [`RadiusRule::pixel_covariance`] reduces the pose covariance.
     factor: CovFactor,
-    /// `(a, b, c, floor² / k², floor as f32)` when the shortcut applies.
-    floor: Option<(f64, f64, f64, f64, f32)>,
+    /// The Cholesky factor in single precision, as [`CholeskyLanes`] uses it (zeros when
+    /// there is none).
+    l32: [[f32; 6]; 6],
 }
 
 /// The pose covariance as [`RadiusRule::pixel_covariance`] uses it, symmetrised as the block
@@ -174,28 +156,6 @@ impl RadiusRule {
         let s_tw: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(0, 3).into_owned();
         let s_ww: Matrix3<f64> = cov.cov.fixed_view::<3, 3>(3, 3).into_owned();
         let kp_var = mode.keypoint_sigma_px().powi(2);
-        let floor = match *mode {
-            RadiusMode::FromCovariance {
-                sigma_factor,
-                min_radius_px,
-                ..
-            } if min_radius_px > 0.0 && sigma_factor > 0.0 => {
-                let t = (min_radius_px / sigma_factor).powi(2);
-                let (a, b, c) = (
-                    spectral_norm_bound(&s_tt),
-                    spectral_norm_bound(&s_tw),
-                    spectral_norm_bound(&s_ww),
-                );
-                [a, b, c, t].iter().all(|v| v.is_finite()).then_some((
-                    a,
-                    b,
-                    c,
-                    t,
-                    min_radius_px as f32,
-                ))
-            }
-            _ => None,
-        };
         let mut sym = Matrix6::zeros();
         sym.fixed_view_mut::<3, 3>(0, 0).copy_from(&s_tt);
         sym.fixed_view_mut::<3, 3>(0, 3).copy_from(&s_tw);
@@ -212,11 +172,17 @@ impl RadiusRule {
             Some(ch) if sym.iter().all(|v| v.is_finite()) => CovFactor::Cholesky(rows(&ch.l())),
             _ => CovFactor::Full(rows(&sym)),
         };
+        let l32 = match &factor {
+            CovFactor::Cholesky(l) => {
+                std::array::from_fn(|i| std::array::from_fn(|j| l[i][j] as f32))
+            }
+            CovFactor::Full(_) => [[0.0; 6]; 6],
+        };
         RadiusRule {
             mode: *mode,
             kp_var,
             factor,
-            floor,
+            l32,
         }
     }
 
@@ -273,47 +239,21 @@ impl RadiusRule {
         Matrix2::new(c00 + self.kp_var, c01, c01, c11 + self.kp_var)
     }
 
-    /// [`RadiusRule::floor_radius_px`] (the same answer), trying first a bound without a
-    /// square root: `|p| <= (|p|² + s²) / (2 s)` for any `s > 0` (equality at `s = |p|`),
-    /// here with `s` the previous point's `|p|` (neighbouring points have similar depths) and a
-    /// relative 1e-12 added for rounding. Every operation of the bound is monotone in `|p|`
-    /// (all its coefficients are >= 0), so if the larger bound passes the test, the exact one
-    /// does too; otherwise the exact test decides, and its `|p|` becomes the next guess.
+    /// The radius of one point: [`CholeskyLanes`] (single precision) for a Cholesky rule, else
+    /// `mode.radius_px(|| pixel covariance)`.
     #[inline]
-    fn floor_radius_px_near(
-        &self,
-        pc: &Vector3<f64>,
-        jac: &Matrix2x3<f64>,
-        guess: &mut Option<(f64, f64)>,
-    ) -> Option<f32> {
-        let (a, b, c, t, floor) = self.floor?;
-        let p2 = pc.norm_squared();
-        if let Some((s2, inv_2s)) = *guess {
-            let norm_up = (p2 + s2) * inv_2s * (1.0 + 1e-12);
-            let bound = jac.norm_squared() * (a + 2.0 * b * norm_up + c * p2) + self.kp_var;
-            if bound * (1.0 + 1e-6) < t {
-                return Some(floor);
-            }
-        }
-        let norm = p2.sqrt();
-        *guess = (norm > 0.0 && norm.is_finite()).then(|| (p2, 0.5 / norm));
-        self.floor_radius_px(pc, jac)
-    }
-
-    /// The floor, if the bound proves that the radius is at it.
-    #[inline]
-    fn floor_radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> Option<f32> {
-        let (a, b, c, t, floor) = self.floor?;
-        let p2 = pc.norm_squared();
-        let bound = jac.norm_squared() * (a + 2.0 * b * p2.sqrt() + c * p2) + self.kp_var;
-        (bound * (1.0 + 1e-6) < t).then_some(floor)
-    }
-
-    /// `mode.radius_px(|| pixel covariance)`, computed in full.
-    #[inline]
-    fn full_radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
+    fn radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
         if let Some(lanes) = self.lanes() {
-            let [r] = lanes.radii::<1>(&[lane_input(pc, jac)]);
+            let pcs = [[pc.x], [pc.y], [pc.z]];
+            let jacs = [
+                [jac[(0, 0)]],
+                [jac[(0, 1)]],
+                [jac[(0, 2)]],
+                [jac[(1, 0)]],
+                [jac[(1, 1)]],
+                [jac[(1, 2)]],
+            ];
+            let [r] = lanes.radii::<1>(&pcs, &jacs);
             return r;
         }
         self.mode.radius_px(|| self.pixel_covariance(pc, jac))
@@ -325,7 +265,7 @@ impl RadiusRule {
     fn lanes(&self) -> Option<CholeskyLanes<'_>> {
         match (&self.factor, self.mode) {
             (
-                CovFactor::Cholesky(l),
+                CovFactor::Cholesky(_),
                 RadiusMode::FromCovariance {
                     sigma_factor,
                     min_radius_px,
@@ -333,21 +273,14 @@ impl RadiusRule {
                     ..
                 },
             ) => Some(CholeskyLanes {
-                l,
-                kp_var: self.kp_var,
-                sigma_factor,
-                min_radius_px,
-                max_radius_px,
+                l: &self.l32,
+                kp_var: self.kp_var as f32,
+                sigma_factor: sigma_factor as f32,
+                min_radius_px: min_radius_px as f32,
+                max_radius_px: max_radius_px as f32,
             }),
             _ => None,
         }
-    }
-
-    /// Same value as `mode.radius_px(|| pixel covariance)`.
-    #[cfg(test)]
-    fn radius_px(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
-        self.floor_radius_px(pc, jac)
-            .unwrap_or_else(|| self.full_radius_px(pc, jac))
     }
 }
 
@@ -357,120 +290,48 @@ fn dot6(a: &[f64; 6], b: &[f64; 6]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
-/// Applies a [`RadiusRule`] to a stream of points, and stops trying the floor shortcut once it
-/// clearly does not pay (fewer than a quarter of the first 256 points at the floor, e.g. the
-/// first pass with a CDGNSS prior): the bound then only costs time. The radius is the same
-/// either way.
-struct RadiusStream<'a> {
-    rule: &'a RadiusRule,
-    try_floor: bool,
-    tried: u32,
-    hits: u32,
-    /// `(s², 1 / (2 s))` for the sqrt-free test of [`RadiusRule::floor_radius_px_near`]: `s`
-    /// is the last `|p|` computed exactly (none yet: `None`).
-    norm_guess: Option<(f64, f64)>,
-}
-
-impl<'a> RadiusStream<'a> {
-    fn new(rule: &'a RadiusRule) -> RadiusStream<'a> {
-        RadiusStream {
-            rule,
-            try_floor: rule.floor.is_some(),
-            tried: 0,
-            hits: 0,
-            norm_guess: None,
-        }
-    }
-
-    /// The radius of one point, shortcut or in full (the point-by-point form the batch is
-    /// tested against).
-    #[cfg(test)]
-    fn radius_px(&mut self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> f32 {
-        match self.floor_shortcut(pc, jac) {
-            Some(r) => r,
-            None => self.rule.full_radius_px(pc, jac),
-        }
-    }
-
-    /// The floor, when the shortcut is still tried and proves the radius is at it; `None`
-    /// means the radius has to be computed in full. The shortcut is given up after 256 tries
-    /// if fewer than a quarter of them hit.
-    #[inline]
-    fn floor_shortcut(&mut self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> Option<f32> {
-        if !self.try_floor {
-            return None;
-        }
-        self.tried += 1;
-        if let Some(r) = self
-            .rule
-            .floor_radius_px_near(pc, jac, &mut self.norm_guess)
-        {
-            self.hits += 1;
-            return Some(r);
-        }
-        if self.tried >= 256 && self.hits < self.tried / 4 {
-            self.try_floor = false;
-        }
-        None
-    }
-}
-
-/// A point's camera-frame position and the rows of its projection Jacobian, as the lane code
-/// reads them.
-type LaneInput = ([f64; 3], [f64; 6]);
-
-#[inline(always)]
-fn lane_input(pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> LaneInput {
-    (
-        [pc.x, pc.y, pc.z],
-        [
-            jac[(0, 0)],
-            jac[(0, 1)],
-            jac[(0, 2)],
-            jac[(1, 0)],
-            jac[(1, 1)],
-            jac[(1, 2)],
-        ],
-    )
-}
-
-/// The full radius computation for a Cholesky-factored covariance, written for `N` points at
-/// once ("lanes"): every lane performs exactly the operations of
-/// `mode.radius_px(|| RadiusRule::pixel_covariance(..))` in the same order (the rows `b_a`,
-/// `w_a = Lᵀ b_a` summed from `i = k` up, the three dot products summed over `k`, the 2x2
-/// eigenvalue, the square root, the clamp), so any `N` gives the same bits as the scalar
-/// path; with `N = 4` inside an AVX2 function the compiler turns the lane loops into 4-wide
-/// vector instructions (IEEE multiply, add, divide and square root, never fused).
+/// The full radius computation for a Cholesky-factored covariance, in single precision,
+/// written for `N` points at once ("lanes"): the pixel covariance `B L Lᵀ Bᵀ + σ_kp² I`
+/// (rows `b_a` of `B`, `w_a = Lᵀ b_a` summed from `i = k` up, three dot products summed over
+/// `k`), its largest eigenvalue, the square root and the clamp, every lane performing the
+/// same operations in the same order, so any `N` gives the same bits; with `N = 8` inside an
+/// AVX2 function the compiler turns the lane loops into 8-wide vector instructions (IEEE
+/// multiply, add, subtract and square root, never fused). Single precision keeps the radius
+/// to ~1e-6 of the double-precision formula ([`RadiusRule::pixel_covariance`]; the tests
+/// compare them), far finer than a search circle needs, at twice the lanes.
 struct CholeskyLanes<'a> {
-    l: &'a [[f64; 6]; 6],
-    kp_var: f64,
-    sigma_factor: f64,
-    min_radius_px: f64,
-    max_radius_px: f64,
+    l: &'a [[f32; 6]; 6],
+    kp_var: f32,
+    sigma_factor: f32,
+    min_radius_px: f32,
+    max_radius_px: f32,
 }
 
 impl CholeskyLanes<'_> {
+    /// The radii of `N` points from their camera-frame positions `pc[axis][lane]` and
+    /// projection Jacobians `jac[entry][lane]` (row-major, as `ProjectedLanes::jacobian` holds them).
     #[inline(always)]
-    fn radii<const N: usize>(&self, input: &[LaneInput; N]) -> [f32; N] {
-        let mut b0 = [[0.0f64; N]; 6];
-        let mut b1 = [[0.0f64; N]; 6];
-        for (n, (p, j)) in input.iter().enumerate() {
+    fn radii<const N: usize>(&self, pc: &[[f64; N]; 3], jac: &[[f64; N]; 6]) -> [f32; N] {
+        let mut b0 = [[0.0f32; N]; 6];
+        let mut b1 = [[0.0f32; N]; 6];
+        for n in 0..N {
+            let (px, py, pz) = (pc[0][n] as f32, pc[1][n] as f32, pc[2][n] as f32);
             for (a, b) in [(0usize, &mut b0), (3, &mut b1)] {
-                let (jx, jy, jz) = (j[a], j[a + 1], j[a + 2]);
+                let (jx, jy, jz) = (jac[a][n] as f32, jac[a + 1][n] as f32, jac[a + 2][n] as f32);
                 b[0][n] = jx;
                 b[1][n] = jy;
                 b[2][n] = jz;
-                b[3][n] = p[1] * jz - p[2] * jy;
-                b[4][n] = p[2] * jx - p[0] * jz;
-                b[5][n] = p[0] * jy - p[1] * jx;
+                b[3][n] = py * jz - pz * jy;
+                b[4][n] = pz * jx - px * jz;
+                b[5][n] = px * jy - py * jx;
             }
         }
-        let mut c00 = [0.0f64; N];
-        let mut c01 = [0.0f64; N];
-        let mut c11 = [0.0f64; N];
+        let mut c00 = [0.0f32; N];
+        let mut c01 = [0.0f32; N];
+        let mut c11 = [0.0f32; N];
         for k in 0..6 {
-            let mut w0 = [0.0f64; N];
-            let mut w1 = [0.0f64; N];
+            let mut w0 = [0.0f32; N];
+            let mut w1 = [0.0f32; N];
             for i in k..6 {
                 let lik = self.l[i][k];
                 for n in 0..N {
@@ -486,11 +347,11 @@ impl CholeskyLanes<'_> {
         }
         let mut out = [0.0f32; N];
         for n in 0..N {
-            // `Matrix2::new(c00 + σ², c01, c01, c11 + σ²)`, then `largest_eigenvalue_sym2`,
-            // then `RadiusMode::radius_px`.
+            // The 2x2 matrix's largest eigenvalue (as `largest_eigenvalue_sym2`), then
+            // `RadiusMode::radius_px`'s root, fallback and clamp.
             let a = c00[n] + self.kp_var;
             let d = c11[n] + self.kp_var;
-            let b = 0.5 * (c01[n] + c01[n]);
+            let b = c01[n];
             let half_tr = 0.5 * (a + d);
             let half_diff = 0.5 * (a - d);
             let lambda = half_tr + (half_diff * half_diff + b * b).sqrt();
@@ -501,133 +362,32 @@ impl CholeskyLanes<'_> {
             };
             let r = self.sigma_factor * lambda.sqrt();
             let r = if r.is_finite() { r } else { self.max_radius_px };
-            out[n] = r.clamp(self.min_radius_px, self.max_radius_px) as f32;
+            out[n] = r.clamp(self.min_radius_px, self.max_radius_px);
         }
         out
     }
-
-    /// [`CholeskyLanes::radii`] over `input`, four at a time, into `out` (same length).
-    #[inline(always)]
-    fn radii_into(&self, input: &[LaneInput], out: &mut [f32]) {
-        let mut chunks = input.chunks_exact(4);
-        let mut outs = out.chunks_exact_mut(4);
-        for (c, o) in (&mut chunks).zip(&mut outs) {
-            if let Ok(c) = <&[LaneInput; 4]>::try_from(c) {
-                o.copy_from_slice(&self.radii::<4>(c));
-            }
-        }
-        for (c, o) in chunks.remainder().iter().zip(outs.into_remainder()) {
-            let [r] = self.radii::<1>(&[*c]);
-            *o = r;
-        }
-    }
-
-    /// [`CholeskyLanes::radii_into`] compiled for AVX2.
-    ///
-    /// # Safety
-    /// The CPU must support AVX2.
-    #[cfg(target_arch = "x86_64")]
-    #[allow(unsafe_code)]
-    #[target_feature(enable = "avx2")]
-    unsafe fn radii_into_avx2(&self, input: &[LaneInput], out: &mut [f32]) {
-        self.radii_into(input, out);
-    }
-
-    /// [`CholeskyLanes::radii_into`] with the widest vectors this CPU has.
-    #[allow(unsafe_code)]
-    fn radii_into_best(&self, input: &[LaneInput], out: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if crate::distance::Kernel::best_available() == crate::distance::Kernel::Avx2 {
-            // SAFETY: AVX2 support was verified at run time by `best_available`.
-            unsafe { self.radii_into_avx2(input, out) };
-            return;
-        }
-        self.radii_into(input, out);
-    }
 }
 
-/// Points of a projection pass waiting for their radius. A point the [`RadiusStream`]'s floor
-/// shortcut cannot settle (every point, once the stream has given the shortcut up: the first
-/// pass, after 256 points) gets its radius, for a Cholesky rule, [`RADIUS_BATCH`] at a time
-/// from [`CholeskyLanes`] (4-wide on AVX2); for other rules point by point from the stream.
-/// Same radii in every case.
-struct RadiusBatch {
-    /// Queued points: index into the output points, and lane input (index-aligned).
-    targets: Vec<usize>,
-    pending: Vec<LaneInput>,
-    radii: Vec<f32>,
-}
-
-/// Points per [`RadiusBatch`] (performance only).
-const RADIUS_BATCH: usize = 64;
-
-impl RadiusBatch {
-    fn new() -> RadiusBatch {
-        RadiusBatch {
-            targets: Vec::with_capacity(RADIUS_BATCH),
-            pending: Vec::with_capacity(RADIUS_BATCH),
-            radii: Vec::with_capacity(RADIUS_BATCH),
-        }
-    }
-
-    /// Gives the last point of `points` (camera-frame position `pc`, Jacobian `jac`) its
-    /// radius: the floor shortcut's now, or else the full radius, queued for the lanes (at
-    /// the next flush) when the rule has them.
-    #[inline]
-    fn push(
-        &mut self,
-        stream: &mut RadiusStream<'_>,
-        points: &mut [ProjectedPoint],
-        pc: &Vector3<f64>,
-        jac: &Matrix2x3<f64>,
-    ) {
-        let Some(last) = points.len().checked_sub(1) else {
-            return;
-        };
-        let shortcut = stream.floor_shortcut(pc, jac);
-        if shortcut.is_some() || stream.rule.lanes().is_none() {
-            if let Some(p) = points.get_mut(last) {
-                p.radius_px = shortcut.unwrap_or_else(|| stream.rule.full_radius_px(pc, jac));
-            }
-            return;
-        }
-        self.targets.push(last);
-        self.pending.push(lane_input(pc, jac));
-        if self.pending.len() == RADIUS_BATCH {
-            self.flush(stream, points);
-        }
-    }
-
-    /// Fills in the radii of the queued points.
-    fn flush(&mut self, stream: &RadiusStream<'_>, points: &mut [ProjectedPoint]) {
-        if self.pending.is_empty() {
-            return;
-        }
-        if let Some(lanes) = stream.rule.lanes() {
-            self.radii.clear();
-            self.radii.resize(self.pending.len(), 0.0);
-            lanes.radii_into_best(&self.pending, &mut self.radii);
-            for (&i, &r) in self.targets.iter().zip(&self.radii) {
-                if let Some(p) = points.get_mut(i) {
-                    p.radius_px = r;
-                }
-            }
-        }
-        self.targets.clear();
-        self.pending.clear();
-    }
-}
+/// Points per [`LensBatch`].
+const LENS_LANES: usize = 8;
 
 /// Points of a projection pass that passed the depth (and visibility) tests, waiting for the
-/// lens model: projected four at a time by `Camera::project_with_jacobian_lanes` (compiled for
-/// AVX2 when the CPU has it; the same bits as the scalar function), then tested against the
-/// image bounds and appended, in their order, to the projection and the [`RadiusBatch`].
+/// lens model and their radius: [`LENS_LANES`] at a time, projected by
+/// `Camera::project_with_jacobian_lanes` (the same bits as the scalar function) and given
+/// their radii by [`CholeskyLanes`] straight from the projected lanes (for other radius rules,
+/// point by point by [`RadiusRule::radius_px`]), the whole batch compiled for AVX2 when the
+/// CPU has it; then tested against the image bounds and appended, in their order, to the
+/// projection.
 struct LensBatch<'c> {
     camera: &'c Camera,
+    rule: &'c RadiusRule,
     /// `[-m, w + m] x [-m, h + m]`, pixels.
     bounds: [f64; 4],
-    map_index: [u32; 4],
-    pc: [Vector3<f64>; 4],
+    /// Only points inside one of these `[x_min, y_min, x_max, y_max]` rectangles (pixels,
+    /// inclusive) get a radius; `None`: every point.
+    windows: Option<&'c [[f64; 4]]>,
+    map_index: [u32; LENS_LANES],
+    pc: [Vector3<f64>; LENS_LANES],
     len: usize,
     /// Whether the AVX2 copy runs (x86-64 only).
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
@@ -635,13 +395,20 @@ struct LensBatch<'c> {
 }
 
 impl<'c> LensBatch<'c> {
-    fn new(camera: &'c Camera, margin_px: f64) -> LensBatch<'c> {
+    fn new(
+        camera: &'c Camera,
+        rule: &'c RadiusRule,
+        margin_px: f64,
+        windows: Option<&'c [[f64; 4]]>,
+    ) -> LensBatch<'c> {
         let (w, h) = (f64::from(camera.width_px()), f64::from(camera.height_px()));
         LensBatch {
             camera,
+            rule,
             bounds: [-margin_px, w + margin_px, -margin_px, h + margin_px],
-            map_index: [0; 4],
-            pc: [Vector3::zeros(); 4],
+            windows,
+            map_index: [0; LENS_LANES],
+            pc: [Vector3::zeros(); LENS_LANES],
             len: 0,
             avx2: crate::distance::Kernel::best_available() == crate::distance::Kernel::Avx2,
         }
@@ -649,89 +416,96 @@ impl<'c> LensBatch<'c> {
 
     /// Queues map point `map_index` at camera-frame position `pc`.
     #[inline]
-    fn push(
-        &mut self,
-        map_index: u32,
-        pc: Vector3<f64>,
-        out: &mut Projection,
-        radii: &mut RadiusStream<'_>,
-        batch: &mut RadiusBatch,
-    ) {
+    fn push(&mut self, map_index: u32, pc: Vector3<f64>, out: &mut Projection) {
         if let (Some(i), Some(p)) = (self.map_index.get_mut(self.len), self.pc.get_mut(self.len)) {
             *i = map_index;
             *p = pc;
             self.len += 1;
         }
-        if self.len == 4 {
-            self.flush(out, radii, batch);
+        if self.len == LENS_LANES {
+            self.flush(out);
         }
     }
 
     /// Projects the queued points and appends those inside the image (with margin).
     #[allow(unsafe_code)]
-    fn flush(
-        &mut self,
-        out: &mut Projection,
-        radii: &mut RadiusStream<'_>,
-        batch: &mut RadiusBatch,
-    ) {
-        // With fewer than four queued (the end of a pass), the other lanes hold earlier
+    fn flush(&mut self, out: &mut Projection) {
+        if self.len == 0 {
+            return;
+        }
+        #[cfg(target_arch = "x86_64")]
+        if self.avx2 {
+            // SAFETY: AVX2 support was verified at run time (`Kernel::best_available`).
+            unsafe { self.flush_avx2(out) };
+            return;
+        }
+        self.flush_lanes(out);
+    }
+
+    /// [`LensBatch::flush_lanes`] compiled for AVX2.
+    ///
+    /// # Safety
+    /// The CPU must support AVX2.
+    #[cfg(target_arch = "x86_64")]
+    #[allow(unsafe_code)]
+    #[target_feature(enable = "avx2")]
+    unsafe fn flush_avx2(&mut self, out: &mut Projection) {
+        self.flush_lanes(out);
+    }
+
+    #[inline(always)]
+    fn flush_lanes(&mut self, out: &mut Projection) {
+        // With fewer than LENS_LANES queued (the end of a pass), the other lanes hold earlier
         // points; they are projected again and not read.
-        let projected = {
-            #[cfg(target_arch = "x86_64")]
-            {
-                if self.avx2 {
-                    // SAFETY: AVX2 support was verified at run time (`Kernel::best_available`).
-                    unsafe { project4_avx2(self.camera, &self.pc) }
-                } else {
-                    self.camera.project_with_jacobian_lanes(&self.pc)
+        let projected = self.camera.project_with_jacobian_lanes(&self.pc);
+        let [x_lo, x_hi, y_lo, y_hi] = self.bounds;
+        let mut keep = [false; LENS_LANES];
+        let mut searched = [false; LENS_LANES];
+        for n in 0..LENS_LANES {
+            let (x, y) = (projected.pixel[0][n], projected.pixel[1][n]);
+            keep[n] = projected.valid[n] && x >= x_lo && x <= x_hi && y >= y_lo && y <= y_hi;
+            // Every window tested (no early exit).
+            searched[n] = keep[n]
+                && self.windows.is_none_or(|ws| {
+                    ws.iter().fold(false, |acc, w| {
+                        acc | ((x >= w[0]) & (y >= w[1]) & (x <= w[2]) & (y <= w[3]))
+                    })
+                });
+        }
+        let mut radii = [f32::NAN; LENS_LANES];
+        if searched.iter().take(self.len).any(|&s| s) {
+            match self.rule.lanes() {
+                Some(lanes) => {
+                    let pc: [[f64; LENS_LANES]; 3] =
+                        std::array::from_fn(|a| std::array::from_fn(|n| self.pc[n][a]));
+                    radii = lanes.radii(&pc, &projected.jacobian);
+                }
+                None => {
+                    for (n, r) in radii.iter_mut().enumerate().take(self.len) {
+                        if let (true, Some((_, jac))) = (searched[n], projected.lane(n)) {
+                            *r = self.rule.radius_px(&self.pc[n], &jac);
+                        }
+                    }
                 }
             }
-            #[cfg(not(target_arch = "x86_64"))]
-            {
-                self.camera.project_with_jacobian_lanes(&self.pc)
+        }
+        for n in 0..self.len {
+            if !keep[n] {
+                out.stats.outside_image += 1;
+                continue;
             }
-        };
-        let [x_lo, x_hi, y_lo, y_hi] = self.bounds;
-        for (n, (&map_index, pc)) in self
-            .map_index
-            .iter()
-            .zip(&self.pc)
-            .enumerate()
-            .take(self.len)
-        {
-            let Some((px, jac)) = projected.lane(n) else {
-                out.stats.outside_image += 1;
-                continue;
-            };
-            if !(px.x >= x_lo && px.x <= x_hi && px.y >= y_lo && px.y <= y_hi) {
-                out.stats.outside_image += 1;
-                continue;
+            if !searched[n] {
+                out.stats.without_radius += 1;
             }
             out.points.push(ProjectedPoint {
-                map_index,
-                pixel_px: [px.x as f32, px.y as f32],
-                depth_m: pc.z as f32,
-                radius_px: 0.0,
+                map_index: self.map_index[n],
+                pixel_px: [projected.pixel[0][n] as f32, projected.pixel[1][n] as f32],
+                depth_m: self.pc[n].z as f32,
+                radius_px: if searched[n] { radii[n] } else { f32::NAN },
             });
-            batch.push(radii, &mut out.points, pc, &jac);
         }
         self.len = 0;
     }
-}
-
-/// `Camera::project_with_jacobian_lanes` of four points, compiled for AVX2.
-///
-/// # Safety
-/// The CPU must support AVX2.
-#[cfg(target_arch = "x86_64")]
-#[allow(unsafe_code)]
-#[target_feature(enable = "avx2")]
-unsafe fn project4_avx2(
-    camera: &Camera,
-    pc: &[Vector3<f64>; 4],
-) -> mapdelta_geom::camera::ProjectedLanes<4> {
-    camera.project_with_jacobian_lanes(pc)
 }
 
 /// Largest eigenvalue of a symmetric 2x2 matrix (clamped at 0; NaN for NaN input).
@@ -954,6 +728,8 @@ pub struct ProjectionStats {
     pub distance_rejected: u32,
     /// Kept.
     pub projected: u32,
+    /// Kept without a search radius (outside the windows of [`project_map_in_windows`]).
+    pub without_radius: u32,
 }
 
 /// Projected points and counters.
@@ -1035,6 +811,41 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
     cov: &PoseCovariance,
     cfg: &ProjectionConfig,
 ) -> Result<Projection, DetectError> {
+    project(map, camera, cam_from_world, cov, cfg, None)
+}
+
+/// [`project_map_with_covariance`] (the same points, pixels, depths and counters), except that
+/// only points whose pixel lies inside one of `windows_px` (`[x_min, y_min, x_max, y_max]`,
+/// inclusive) get their search radius; the others keep a NaN radius (counted in
+/// [`ProjectionStats::without_radius`]), which matching never pairs. The radius is the costly
+/// part of projecting a point; a first pass that only looks at features inside some windows
+/// needs it only near them, while [`reproject`] still takes every kept point. Errors as
+/// [`project_map_with_covariance`], and a non-finite window bound.
+pub fn project_map_in_windows<D: AsRef<[u8]>>(
+    map: &Map<D>,
+    camera: &Camera,
+    cam_from_world: &CamFromWorld,
+    cov: &PoseCovariance,
+    cfg: &ProjectionConfig,
+    windows_px: &[[f64; 4]],
+) -> Result<Projection, DetectError> {
+    if windows_px.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(DetectError::NonFinite {
+            what: "projection window",
+        });
+    }
+    project(map, camera, cam_from_world, cov, cfg, Some(windows_px))
+}
+
+/// The body of [`project_map_with_covariance`] and [`project_map_in_windows`].
+fn project<D: AsRef<[u8]>>(
+    map: &Map<D>,
+    camera: &Camera,
+    cam_from_world: &CamFromWorld,
+    cov: &PoseCovariance,
+    cfg: &ProjectionConfig,
+    windows: Option<&[[f64; 4]]>,
+) -> Result<Projection, DetectError> {
     validate_inputs(cam_from_world, cov, cfg)?;
     let frustum = Frustum::new(camera, cam_from_world, cfg.near_m, cfg.far_m).map_err(|e| {
         DetectError::Frustum {
@@ -1053,13 +864,15 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
         1.0 + cfg.distance_slack_ratio,
     );
     let radius_rule = RadiusRule::new(&cfg.radius, cov);
-    let mut radii = RadiusStream::new(&radius_rule);
-    let mut batch = RadiusBatch::new();
-    let mut lenses = LensBatch::new(camera, cfg.margin_px);
+    let mut lenses = LensBatch::new(camera, &radius_rule, cfg.margin_px, windows);
     // `cos(slack)` and `sin(slack)` once, not per point.
     let (cos_slack, sin_slack) = (slack.cos(), slack.sin());
+    // Room for every candidate up front (growing the list would copy it several times).
+    let ranges: Vec<_> = map.query_frustum(&frustum).collect();
     let mut out = Projection::default();
-    for range in map.query_frustum(&frustum) {
+    out.points
+        .reserve(ranges.iter().map(|r| r.len()).sum::<usize>());
+    for range in ranges {
         for i in range {
             let (Some(p), Some(vis)) = (positions.get(i as usize), visibility.get(i as usize))
             else {
@@ -1098,11 +911,10 @@ pub fn project_map_with_covariance<D: AsRef<[u8]>>(
                     continue;
                 }
             }
-            lenses.push(i, pc, &mut out, &mut radii, &mut batch);
+            lenses.push(i, pc, &mut out);
         }
     }
-    lenses.flush(&mut out, &mut radii, &mut batch);
-    batch.flush(&radii, &mut out.points);
+    lenses.flush(&mut out);
     out.stats.projected = out.points.len() as u32;
     Ok(out)
 }
@@ -1125,9 +937,7 @@ pub fn reproject<D: AsRef<[u8]>>(
     let r = r.matrix();
     let t = cam_from_world.translation;
     let radius_rule = RadiusRule::new(&cfg.radius, cov);
-    let mut radii = RadiusStream::new(&radius_rule);
-    let mut batch = RadiusBatch::new();
-    let mut lenses = LensBatch::new(camera, cfg.margin_px);
+    let mut lenses = LensBatch::new(camera, &radius_rule, cfg.margin_px, None);
     let mut out = Projection {
         points: Vec::with_capacity(previous.points.len()),
         stats: ProjectionStats {
@@ -1149,10 +959,9 @@ pub fn reproject<D: AsRef<[u8]>>(
             out.stats.depth_rejected += 1;
             continue;
         }
-        lenses.push(prev.map_index, pc, &mut out, &mut radii, &mut batch);
+        lenses.push(prev.map_index, pc, &mut out);
     }
-    lenses.flush(&mut out, &mut radii, &mut batch);
-    batch.flush(&radii, &mut out.points);
+    lenses.flush(&mut out);
     out.stats.projected = out.points.len() as u32;
     Ok(out)
 }
@@ -1259,18 +1068,16 @@ mod tests {
     }
 
     #[test]
-    fn batched_and_vector_radii_equal_the_point_by_point_stream() {
-        // Through `RadiusBatch` (as the projection loops use it) and through the lane code
-        // directly, for covariances that are positive definite (lanes), singular (no
-        // Cholesky factor: point by point) and small enough that the floor shortcut stays on.
+    fn lane_radii_equal_the_point_by_point_radius() {
+        // Through a projection's lens batches (as the projection loops use them) and through
+        // the lane code directly, for covariances that are positive definite (lanes) and
+        // singular (no Cholesky factor: point by point); every lane form gives the one-point
+        // bits, and those are the double-precision formula to 1e-5.
         let cam = fixture_camera();
         let mut g = Gauss(23);
         let mut lane_rules = 0;
-        // Trials in which the shortcut stayed on and still missed some points (those are
-        // queued for the lanes between points it settled).
-        let mut mixed = 0;
-        for trial in 0..12 {
-            let scale = [3e-3, 1e-2, 3e-4, 1e-4, 4e-5][trial % 5];
+        for trial in 0..14 {
+            let scale = [3e-3, 1e-2, 3e-4, 1e-4, 4e-5, 2e-4, 1.5e-4][trial % 7];
             let a = Matrix6::from_fn(|_, _| g.normal() * scale);
             let mut cov = a * a.transpose();
             if trial % 4 == 3 {
@@ -1292,57 +1099,54 @@ mod tests {
                     (pc, jac)
                 })
                 .collect();
-            let mut want_stream = RadiusStream::new(&rule);
             let want: Vec<f32> = inputs
                 .iter()
-                .map(|(pc, jac)| want_stream.radius_px(pc, jac))
+                .map(|(pc, jac)| rule.radius_px(pc, jac))
                 .collect();
-            let mut stream = RadiusStream::new(&rule);
-            let mut batch = RadiusBatch::new();
-            let mut points = Vec::new();
-            for (pc, jac) in &inputs {
-                points.push(ProjectedPoint {
-                    map_index: points.len() as u32,
-                    pixel_px: [0.0, 0.0],
-                    depth_m: pc.z as f32,
-                    radius_px: f32::NAN,
-                });
-                batch.push(&mut stream, &mut points, pc, jac);
-            }
-            batch.flush(&stream, &mut points);
-            mixed += usize::from(
-                rule.lanes().is_some()
-                    && stream.try_floor
-                    && stream.hits > 0
-                    && stream.hits < stream.tried,
-            );
-            for (k, (p, w)) in points.iter().zip(&want).enumerate() {
-                assert_eq!(
-                    p.radius_px.to_bits(),
-                    w.to_bits(),
-                    "trial {trial}, point {k}"
+            for (k, ((pc, jac), w)) in inputs.iter().zip(&want).enumerate() {
+                let double = rule.mode.radius_px(|| rule.pixel_covariance(pc, jac));
+                assert!(
+                    (f64::from(*w) - f64::from(double)).abs() <= 1e-5 * f64::from(double),
+                    "trial {trial}, point {k}: single {w} vs double {double}"
                 );
             }
-            if let Some(lanes) = rule.lanes() {
-                let lane_in: Vec<LaneInput> =
-                    inputs.iter().map(|(pc, jac)| lane_input(pc, jac)).collect();
-                let mut plain = vec![0.0f32; lane_in.len()];
-                let mut best = vec![0.0f32; lane_in.len()];
-                lanes.radii_into(&lane_in, &mut plain);
-                lanes.radii_into_best(&lane_in, &mut best);
-                for (k, (pc, jac)) in inputs.iter().enumerate() {
-                    let one = rule.mode.radius_px(|| rule.pixel_covariance(pc, jac));
+            // The lens batches, both compiled forms where the CPU has them.
+            for avx2 in [false, true] {
+                let mut batch = LensBatch::new(&cam, &rule, 0.0, None);
+                if avx2 && !batch.avx2 {
+                    continue;
+                }
+                batch.avx2 = avx2;
+                let mut out = Projection::default();
+                for (k, (pc, _)) in inputs.iter().enumerate() {
+                    batch.push(k as u32, *pc, &mut out);
+                }
+                batch.flush(&mut out);
+                assert_eq!(out.points.len() as u32 + out.stats.outside_image, 1001);
+                for p in &out.points {
                     assert_eq!(
-                        plain[k].to_bits(),
-                        one.to_bits(),
-                        "trial {trial}, point {k}"
+                        p.radius_px.to_bits(),
+                        want[p.map_index as usize].to_bits(),
+                        "trial {trial}, point {}, avx2 {avx2}",
+                        p.map_index
                     );
-                    assert_eq!(best[k].to_bits(), one.to_bits(), "trial {trial}, point {k}");
+                }
+            }
+            if let Some(lanes) = rule.lanes() {
+                for chunk in inputs.chunks_exact(8) {
+                    let pc: [[f64; 8]; 3] =
+                        std::array::from_fn(|a| std::array::from_fn(|n| chunk[n].0[a]));
+                    let jac: [[f64; 8]; 6] = std::array::from_fn(|e| {
+                        std::array::from_fn(|n| chunk[n].1[(e / 3, e % 3)])
+                    });
+                    let r = lanes.radii(&pc, &jac);
+                    for (n, (p, j)) in chunk.iter().enumerate() {
+                        assert_eq!(r[n].to_bits(), rule.radius_px(p, j).to_bits());
+                    }
                 }
             }
         }
-        assert!((6..12).contains(&lane_rules), "{lane_rules} lane rules");
-        assert!(mixed > 0, "no trial mixes shortcut hits and queued points");
+        assert!((6..14).contains(&lane_rules), "{lane_rules} lane rules");
     }
 
     #[test]
@@ -1395,14 +1199,15 @@ mod tests {
     }
 
     #[test]
-    fn floor_shortcut_gives_the_same_radius() {
-        // Covariances from tiny (everything at the floor) to large (nothing at the floor),
-        // correlated, some not PSD; points all over the image and at 0.5-20 m.
+    fn radius_forms_agree_on_any_covariance() {
+        // Covariances from tiny (everything at the floor) to large (everything at the clamp),
+        // correlated, some not PSD, some singular; points all over the image and at 0.5-20 m.
+        // The factored product equals the block formula, and the radius (single precision
+        // for a Cholesky factor) the double-precision formula to 1e-5.
         let cam = fixture_camera();
         let mut g = Gauss(17);
-        let mut skipped = 0;
-        let mut total = 0;
         let (mut factored, mut unfactored) = (0, 0);
+        let (mut floored, mut between) = (0, 0);
         for trial in 0..200 {
             let scale = 10f64.powf(-5.0 + 4.0 * g.uniform());
             let a = Matrix6::from_fn(|_, _| g.normal() * scale);
@@ -1428,7 +1233,6 @@ mod tests {
                 CovFactor::Cholesky(_) => factored += 1,
                 CovFactor::Full(_) => unfactored += 1,
             }
-            let mut stream = RadiusStream::new(&rule);
             for _ in 0..300 {
                 let ray = cam
                     .unproject(&Vector2::new(g.uniform() * 1280.0, g.uniform() * 720.0))
@@ -1442,39 +1246,24 @@ mod tests {
                     (fast - blocks).norm() <= 1e-9 * blocks.norm(),
                     "trial {trial}: {fast} vs {blocks}"
                 );
-                let want = mode.radius_px(|| fast);
                 let got = rule.radius_px(&pc, &jac);
-                assert_eq!(stream.radius_px(&pc, &jac).to_bits(), want.to_bits());
-                assert_eq!(
-                    got.to_bits(),
-                    want.to_bits(),
-                    "trial {trial}: {got} vs {want}"
+                let double = mode.radius_px(|| fast);
+                assert!(
+                    (f64::from(got) - f64::from(double)).abs() <= 1e-5 * f64::from(double),
+                    "trial {trial}: {got} vs {double}"
                 );
-                total += 1;
-                if let Some((a, b, c, t, _)) = rule.floor {
-                    let p2 = pc.norm_squared();
-                    let bound =
-                        jac.norm_squared() * (a + 2.0 * b * p2.sqrt() + c * p2) + rule.kp_var;
-                    skipped += usize::from(bound * (1.0 + 1e-6) < t);
-                }
+                floored += usize::from(got == 4.0);
+                between += usize::from(got > 4.0 && got < 16.0);
             }
         }
         assert!(
-            skipped > total / 10 && skipped < total,
-            "{skipped} of {total}"
+            floored > 1000 && between > 1000,
+            "{floored} floored, {between} between"
         );
         assert!(
             factored > 100 && unfactored >= 20,
             "both products: {factored} factored, {unfactored} not"
         );
-        // Fixed radii never take the shortcut.
-        let fixed = RadiusRule::new(
-            &RadiusMode::Fixed { radius_px: 2.0 },
-            &PoseCovariance {
-                cov: Matrix6::zeros(),
-            },
-        );
-        assert!(fixed.floor.is_none());
         // The precomputed trigonometry is the same function.
         for k in 0..100 {
             let ca = -1.0 + 0.02 * f64::from(k);

@@ -12,7 +12,8 @@ use std::path::{Path, PathBuf};
 use mapdelta_colmap::{read_model, Database, Reconstruction};
 use mapdelta_detect::matching::{directed_match, MatchConfig};
 use mapdelta_detect::projection::{
-    project_map, project_map_with_covariance, PoseUncertainty, ProjectionConfig,
+    project_map, project_map_in_windows, project_map_with_covariance, PoseCovariance,
+    PoseUncertainty, ProjectionConfig,
 };
 use mapdelta_detect::refine::{
     perturb_left, refine_pose, CamFromWorld, Correspondence, RefineConfig,
@@ -457,4 +458,114 @@ fn detect_frame_chain_on_an_unchanged_view() {
         "{tracked} of {} region features were triangulated by COLMAP",
         region_features.len()
     );
+}
+
+/// The first pass `detect_frame` plans on a real frame: a window projection equals the full one
+/// except for the radii outside the windows, and matching the plan's features against the
+/// points that got a radius pairs them exactly as matching them against every point.
+#[test]
+fn planned_first_pass_pairs_as_a_pass_over_every_point() {
+    let fx = load();
+    let image_id = 22;
+    let recon = leave_one_out(&fx.recon, image_id);
+    let map = build_map(&fx, &recon);
+    let features = features_of(&fx, image_id);
+    let truth = true_pose(&fx.recon, image_id);
+    let reported = cdgnss_error(&truth, 7);
+    let cfg = mapdelta_detect::FrameConfig {
+        first_pass_max_features: 300,
+        ..mapdelta_detect::FrameConfig::default()
+    };
+    let plan = mapdelta_detect::FirstPassPlan::for_frame(&fx.camera, &features, &cfg)
+        .expect("more features than the first pass takes");
+    assert_eq!(plan.features.len(), 300);
+    let cov =
+        PoseCovariance::from_uncertainty(&PoseUncertainty::CDGNSS, &reported.rotation_matrix())
+            .expect("cov");
+    let full = project_map_with_covariance(&map, &fx.camera, &reported, &cov, &cfg.projection)
+        .expect("project");
+    let windowed = project_map_in_windows(
+        &map,
+        &fx.camera,
+        &reported,
+        &cov,
+        &cfg.projection,
+        &plan.searched_px,
+    )
+    .expect("project");
+    assert_eq!(full.points.len(), windowed.points.len());
+    let inside = |p: &ProjectedPoint| {
+        let (x, y) = (f64::from(p.pixel_px[0]), f64::from(p.pixel_px[1]));
+        plan.searched_px
+            .iter()
+            .any(|w| x >= w[0] && y >= w[1] && x <= w[2] && y <= w[3])
+    };
+    let mut with_radius = 0;
+    for (a, b) in full.points.iter().zip(&windowed.points) {
+        assert_eq!(
+            (a.map_index, a.pixel_px, a.depth_m),
+            (b.map_index, b.pixel_px, b.depth_m)
+        );
+        if inside(a) {
+            assert_eq!(a.radius_px, b.radius_px);
+            with_radius += 1;
+        } else {
+            assert!(b.radius_px.is_nan());
+        }
+    }
+    assert!(with_radius > 0 && with_radius < full.points.len());
+    assert_eq!(
+        windowed.stats.without_radius as usize,
+        full.points.len() - with_radius
+    );
+    assert_eq!(counters_but_radius(&windowed), counters_but_radius(&full));
+    let sub = FrameFeatures {
+        keypoints: plan
+            .features
+            .iter()
+            .map(|&i| features.keypoints[i as usize])
+            .collect(),
+        descriptors: plan
+            .features
+            .iter()
+            .map(|&i| features.descriptors[i as usize])
+            .collect(),
+    };
+    let searched: Vec<ProjectedPoint> = windowed
+        .points
+        .iter()
+        .filter(|p| !p.radius_px.is_nan())
+        .copied()
+        .collect();
+    let pairs = |points: &[ProjectedPoint], r: &MatchResult| -> Vec<(u32, u32, u32)> {
+        r.matches
+            .iter()
+            .map(|m| {
+                (
+                    m.feature_index,
+                    points[m.projected_index as usize].map_index,
+                    m.distance_sq,
+                )
+            })
+            .collect()
+    };
+    let planned = directed_match(&searched, map.descriptors(), &sub, &cfg.matching).expect("m");
+    let every = directed_match(&full.points, map.descriptors(), &sub, &cfg.matching).expect("m");
+    assert!(planned.matches.len() > 50, "{}", planned.matches.len());
+    assert_eq!(pairs(&searched, &planned), pairs(&full.points, &every));
+    assert_eq!(planned.unmatched_features, every.unmatched_features);
+    assert_eq!(planned.unmatched_reasons, every.unmatched_reasons);
+}
+
+/// The counters of a projection other than `without_radius`.
+fn counters_but_radius(p: &mapdelta_detect::projection::Projection) -> [u32; 6] {
+    let s = p.stats;
+    [
+        s.candidates,
+        s.depth_rejected,
+        s.outside_image,
+        s.view_angle_rejected,
+        s.distance_rejected,
+        s.projected,
+    ]
 }

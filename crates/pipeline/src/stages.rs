@@ -1,11 +1,11 @@
 //! The per-frame compute stages as plain functions (no channels, no async), so each can be
 //! tested on small inputs: decode -> extract features -> detect (project + match, refine, a
-//! second pass, change regions: `mapdelta_detect::detect_frame`) -> annotate.
+//! second pass, change regions: `mapdelta_detect::FrameDetector`) -> annotate.
 
 use image::RgbImage;
 use mapdelta_detect::{
-    detect_frame, CamFromWorld, FrameConfig, FrameDetection, FrameFeatures, Keypoint,
-    PoseUncertainty,
+    detect_frame, CamFromWorld, FrameConfig, FrameDetection, FrameDetector, FrameFeatures,
+    Keypoint, PoseUncertainty,
 };
 use mapdelta_geom::camera::Camera;
 use mapdelta_map::Map;
@@ -134,9 +134,16 @@ pub enum PoseSource {
     Refined,
 }
 
+thread_local! {
+    /// Each compute thread's detector: its scratch space (the matcher's grid, lanes and
+    /// result buffers, sized for the largest frame so far) is kept from frame to frame.
+    static FRAME_DETECTOR: std::cell::RefCell<FrameDetector> =
+        std::cell::RefCell::new(FrameDetector::new());
+}
+
 /// Projects the map with the reported pose and its uncertainty, matches, refines the pose
 /// and matches again when the refinement is accepted, and clusters what stayed unmatched
-/// (`mapdelta_detect::detect_frame`). Stage times go into `times`.
+/// (`mapdelta_detect::FrameDetector`, one per compute thread). Stage times go into `times`.
 pub fn detect(
     det: &Detector<impl AsRef<[u8]>>,
     cam_from_world: &CamFromWorld,
@@ -144,15 +151,30 @@ pub fn detect(
     features: &FrameFeatures,
     times: &mut StageTimes,
 ) -> Result<FrameDetection, FrameDrop> {
-    let d = detect_frame(
-        &det.map,
-        &det.camera,
-        cam_from_world,
-        uncertainty,
-        features,
-        &det.frame,
-    )
-    .map_err(|e| FrameDrop::new(DropReason::Detect, e.to_string()))?;
+    let d = FRAME_DETECTOR
+        .with(|fd| {
+            // Never borrowed twice (nothing in `detect` calls back here); were it, a fresh
+            // detector would serve the frame instead of a panic.
+            match fd.try_borrow_mut() {
+                Ok(mut fd) => fd.detect(
+                    &det.map,
+                    &det.camera,
+                    cam_from_world,
+                    uncertainty,
+                    features,
+                    &det.frame,
+                ),
+                Err(_) => detect_frame(
+                    &det.map,
+                    &det.camera,
+                    cam_from_world,
+                    uncertainty,
+                    features,
+                    &det.frame,
+                ),
+            }
+        })
+        .map_err(|e| FrameDrop::new(DropReason::Detect, e.to_string()))?;
     let t = &d.timings;
     times.add(Stage::Project, t.projection_us);
     times.add(Stage::Match, t.matching_us);
