@@ -420,9 +420,8 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
     // The chain as the service runs it (one detector, its scratch space kept from frame to
     // frame), and with fresh scratch space each time (`detect_frame`).
     let mut detector = FrameDetector::new();
-    let (_, chain_wall, chain_cpu) = timed(reps, || {
-        Ok(detector.detect(&s.map, &s.camera, &s.reported, &unc, &s.features, &cfg)?)
-    })?;
+    let mut chain = || detector.detect(&s.map, &s.camera, &s.reported, &unc, &s.features, &cfg);
+    let (_, chain_wall, chain_cpu) = timed(reps, || Ok(chain()?))?;
     let (_, fresh_wall, fresh_cpu) = timed(reps, || {
         Ok(detect_frame(
             &s.map,
@@ -448,16 +447,17 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
             .map(|&i| s.features.descriptors[i as usize])
             .collect(),
     };
-    let (proj_w, projw_wall, projw_cpu) = timed(reps, || {
-        Ok(project_map_in_windows(
+    let project_windowed = || {
+        project_map_in_windows(
             &s.map,
             &s.camera,
             &s.reported,
             &cov,
             &cfg.projection,
             &plan.searched_px,
-        )?)
-    })?;
+        )
+    };
+    let (proj_w, projw_wall, projw_cpu) = timed(reps, || Ok(project_windowed()?))?;
     let searched: Vec<ProjectedPoint> = proj_w
         .points
         .iter()
@@ -520,14 +520,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         };
         for _ in 0..300 {
             match stage.as_str() {
-                "projection" => drop(std::hint::black_box(project_map_in_windows(
-                    &s.map,
-                    &s.camera,
-                    &s.reported,
-                    &cov,
-                    &cfg.projection,
-                    &plan.searched_px,
-                )?)),
+                "projection" => drop(std::hint::black_box(project_windowed()?)),
                 "first" => drop(std::hint::black_box(directed_match(
                     &searched,
                     s.map.descriptors(),
@@ -541,14 +534,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
                     &cfg.refine,
                 )?)),
                 "reprojection" => drop(std::hint::black_box(reproject_refined()?)),
-                "chain" => drop(std::hint::black_box(detector.detect(
-                    &s.map,
-                    &s.camera,
-                    &s.reported,
-                    &unc,
-                    &s.features,
-                    &cfg,
-                )?)),
+                "chain" => drop(std::hint::black_box(chain()?)),
                 "second" => drop(std::hint::black_box(directed_match(
                     &proj2.points,
                     s.map.descriptors(),

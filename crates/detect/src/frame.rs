@@ -314,186 +314,160 @@ impl FrameDetector {
         features: &FrameFeatures,
         cfg: &FrameConfig,
     ) -> Result<FrameDetection, DetectError> {
-        detect_with(
-            &mut self.matcher,
-            map,
-            camera,
-            reported,
-            uncertainty,
-            features,
-            cfg,
-        )
-    }
-}
-
-/// The body of [`FrameDetector::detect`].
-fn detect_with<D: AsRef<[u8]>>(
-    matcher: &mut Matcher,
-    map: &Map<D>,
-    camera: &Camera,
-    reported: &CamFromWorld,
-    uncertainty: &PoseUncertainty,
-    features: &FrameFeatures,
-    cfg: &FrameConfig,
-) -> Result<FrameDetection, DetectError> {
-    if !(cfg.second_pass_covariance_scale.is_finite() && cfg.second_pass_covariance_scale > 0.0) {
-        return Err(DetectError::InvalidConfig {
-            field: "FrameConfig::second_pass_covariance_scale",
-            value: cfg.second_pass_covariance_scale.to_string(),
-            reason: "must be finite and > 0",
-        });
-    }
-    let start = Instant::now();
-    let mut timings = StageTimings::default();
-
-    let plan = FirstPassPlan::for_frame(camera, features, cfg);
-
-    let t = Instant::now();
-    let cov = PoseCovariance::from_uncertainty(uncertainty, &reported.rotation_matrix())?;
-    // With a plan, only the points near its windows get a radius (the costly part); the
-    // first pass takes those, re-projection takes every point.
-    let (mut projection, first_points): (Projection, Option<Vec<ProjectedPoint>>) = match &plan {
-        Some(plan) => {
-            let p = project_map_in_windows(
-                map,
-                camera,
-                reported,
-                &cov,
-                &cfg.projection,
-                &plan.searched_px,
-            )?;
-            let searched = p
-                .points
-                .iter()
-                .filter(|q| !q.radius_px.is_nan())
-                .copied()
-                .collect();
-            (p, Some(searched))
+        let matcher = &mut self.matcher;
+        if !(cfg.second_pass_covariance_scale.is_finite() && cfg.second_pass_covariance_scale > 0.0)
+        {
+            return Err(DetectError::InvalidConfig {
+                field: "FrameConfig::second_pass_covariance_scale",
+                value: cfg.second_pass_covariance_scale.to_string(),
+                reason: "must be finite and > 0",
+            });
         }
-        None => (
-            project_map_with_covariance(map, camera, reported, &cov, &cfg.projection)?,
-            None,
-        ),
-    };
-    timings.projection_us = micros(t);
+        let start = Instant::now();
+        let mut timings = StageTimings::default();
 
-    // First pass: all features, or the plan's.
-    let t = Instant::now();
-    let (first_features, first_index): (std::borrow::Cow<'_, FrameFeatures>, Option<&[u32]>) =
-        if let Some(plan) = &plan {
-            let idx = &plan.features;
-            let sub = FrameFeatures {
-                keypoints: idx
-                    .iter()
-                    .filter_map(|&i| features.keypoints.get(i as usize).copied())
-                    .collect(),
-                descriptors: idx
-                    .iter()
-                    .filter_map(|&i| features.descriptors.get(i as usize).copied())
-                    .collect(),
-            };
-            (std::borrow::Cow::Owned(sub), Some(idx.as_slice()))
-        } else {
-            (std::borrow::Cow::Borrowed(features), None)
-        };
-    let mut matches = matcher.run(
-        first_points.as_deref().unwrap_or(&projection.points),
-        map.descriptors(),
-        &first_features,
-        &cfg.matching,
-    )?;
-    // Back to the frame's feature indices (the projected indices of a planned pass index its
-    // searched points; only the map and feature indices are used below).
-    if let Some(idx) = first_index {
-        for m in &mut matches.matches {
-            m.feature_index = idx
-                .get(m.feature_index as usize)
-                .copied()
-                .unwrap_or(u32::MAX);
-        }
-    }
-    timings.matching_us = micros(t);
-    let first_pass_matches = matches.matches.len();
+        let plan = FirstPassPlan::for_frame(camera, features, cfg);
 
-    let mut pose = *reported;
-    let mut refinement = None;
-    let mut second_pass = false;
-    if cfg.refine_enabled {
         let t = Instant::now();
-        let corr = correspondences_of(map, features, &matches)?;
-        let r = refine_pose(camera, reported, &corr, &cfg.refine)?;
-        timings.refinement_us = micros(t);
-        if let (true, Some(rcov)) = (r.accepted, r.covariance) {
+        let cov = PoseCovariance::from_uncertainty(uncertainty, &reported.rotation_matrix())?;
+        // With a plan, only the points near its windows get a radius (the costly part); the
+        // first pass takes those, re-projection takes every point.
+        let (mut projection, first_points): (Projection, Option<Vec<ProjectedPoint>>) = match &plan
+        {
+            Some(plan) => {
+                let p = project_map_in_windows(
+                    map,
+                    camera,
+                    reported,
+                    &cov,
+                    &cfg.projection,
+                    &plan.searched_px,
+                )?;
+                let searched = p
+                    .points
+                    .iter()
+                    .filter(|q| !q.radius_px.is_nan())
+                    .copied()
+                    .collect();
+                (p, Some(searched))
+            }
+            None => (
+                project_map_with_covariance(map, camera, reported, &cov, &cfg.projection)?,
+                None,
+            ),
+        };
+        timings.projection_us = micros(t);
+
+        // First pass: all features, or the plan's.
+        let t = Instant::now();
+        let (first_features, first_index): (std::borrow::Cow<'_, FrameFeatures>, Option<&[u32]>) =
+            if let Some(plan) = &plan {
+                let idx = &plan.features;
+                let sub = FrameFeatures {
+                    keypoints: idx
+                        .iter()
+                        .filter_map(|&i| features.keypoints.get(i as usize).copied())
+                        .collect(),
+                    descriptors: idx
+                        .iter()
+                        .filter_map(|&i| features.descriptors.get(i as usize).copied())
+                        .collect(),
+                };
+                (std::borrow::Cow::Owned(sub), Some(idx.as_slice()))
+            } else {
+                (std::borrow::Cow::Borrowed(features), None)
+            };
+        let mut matches = matcher.run(
+            first_points.as_deref().unwrap_or(&projection.points),
+            map.descriptors(),
+            &first_features,
+            &cfg.matching,
+        )?;
+        // Back to the frame's feature indices (the projected indices of a planned pass index its
+        // searched points; only the map and feature indices are used below).
+        if let Some(idx) = first_index {
+            for m in &mut matches.matches {
+                m.feature_index = idx
+                    .get(m.feature_index as usize)
+                    .copied()
+                    .unwrap_or(u32::MAX);
+            }
+        }
+        timings.matching_us = micros(t);
+        let first_pass_matches = matches.matches.len();
+
+        let mut pose = *reported;
+        let mut refinement = None;
+        let mut second_pass = false;
+        if cfg.refine_enabled {
             let t = Instant::now();
-            let scaled = PoseCovariance {
-                cov: rcov.cov * cfg.second_pass_covariance_scale,
-            };
-            let second_cfg = ProjectionConfig {
-                radius: cfg.second_pass_radius,
-                ..cfg.projection.clone()
-            };
-            projection = reproject(&projection, map, camera, &r.pose, &scaled, &second_cfg)?;
+            let corr = correspondences_of(map, features, &matches)?;
+            let r = refine_pose(camera, reported, &corr, &cfg.refine)?;
+            timings.refinement_us = micros(t);
+            if let (true, Some(rcov)) = (r.accepted, r.covariance) {
+                let t = Instant::now();
+                let scaled = PoseCovariance {
+                    cov: rcov.cov * cfg.second_pass_covariance_scale,
+                };
+                let second_cfg = ProjectionConfig {
+                    radius: cfg.second_pass_radius,
+                    ..cfg.projection.clone()
+                };
+                projection = reproject(&projection, map, camera, &r.pose, &scaled, &second_cfg)?;
+                matches = matcher.run(
+                    &projection.points,
+                    map.descriptors(),
+                    features,
+                    &cfg.matching,
+                )?;
+                timings.second_pass_us = micros(t);
+                pose = r.pose;
+                second_pass = true;
+            }
+            refinement = Some(r);
+        }
+        if plan.is_some() && !second_pass {
+            // Refinement failed: the final result must cover every feature and every point.
+            let t = Instant::now();
+            projection = project_map_with_covariance(map, camera, reported, &cov, &cfg.projection)?;
+            timings.projection_us += micros(t);
+            let t = Instant::now();
             matches = matcher.run(
                 &projection.points,
                 map.descriptors(),
                 features,
                 &cfg.matching,
             )?;
-            timings.second_pass_us = micros(t);
-            pose = r.pose;
-            second_pass = true;
+            timings.matching_us += micros(t);
         }
-        refinement = Some(r);
-    }
-    if plan.is_some() && !second_pass {
-        // Refinement failed: the final result must cover every feature and every point.
-        let t = Instant::now();
-        projection = project_map_with_covariance(map, camera, reported, &cov, &cfg.projection)?;
-        timings.projection_us += micros(t);
-        let t = Instant::now();
-        matches = matcher.run(
-            &projection.points,
-            map.descriptors(),
-            features,
-            &cfg.matching,
-        )?;
-        timings.matching_us += micros(t);
-    }
 
-    let t = Instant::now();
-    let regions = change_regions(
-        features,
-        &projection.points,
-        &matches,
-        (camera.width_px(), camera.height_px()),
-        &cfg.regions,
-    )?;
-    timings.regions_us = micros(t);
-    timings.total_us = micros(start);
-    Ok(FrameDetection {
-        pose,
-        projection,
-        matches,
-        first_pass_matches,
-        refinement,
-        second_pass,
-        regions,
-        timings,
-    })
+        let t = Instant::now();
+        let regions = change_regions(
+            features,
+            &projection.points,
+            &matches,
+            (camera.width_px(), camera.height_px()),
+            &cfg.regions,
+        )?;
+        timings.regions_us = micros(t);
+        timings.total_us = micros(start);
+        Ok(FrameDetection {
+            pose,
+            projection,
+            matches,
+            first_pass_matches,
+            refinement,
+            second_pass,
+            regions,
+            timings,
+        })
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    fn kp(x: f32, y: f32) -> Keypoint {
-        Keypoint {
-            x_px: x,
-            y_px: y,
-            scale_px: 1.0,
-            orientation_rad: 0.0,
-        }
-    }
+    use crate::test_support::kp;
 
     fn inside(ws: &[[f64; 4]], k: &Keypoint) -> bool {
         let (x, y) = (f64::from(k.x_px), f64::from(k.y_px));

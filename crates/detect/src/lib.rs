@@ -17,7 +17,7 @@ pub mod projection;
 pub mod refine;
 pub mod regions;
 #[cfg(test)]
-mod test_rng;
+mod test_support;
 
 pub use distance::{Descriptor, Kernel};
 pub use error::DetectError;

@@ -1388,6 +1388,16 @@ impl PointLanes {
     }
 }
 
+/// The mask of a chunk's lanes that lie before the end of its run (`left` points remain).
+#[inline(always)]
+fn valid_lanes(left: usize) -> u32 {
+    if left >= LANES {
+        u32::MAX
+    } else {
+        (1u32 << left) - 1
+    }
+}
+
 /// One chunk of [`PointLanes`]: x, y, ratio radius² and own radius² of [`LANES`] points.
 type Chunk<'a> = [&'a [f32; LANES]; 4];
 
@@ -1491,12 +1501,7 @@ fn gather_candidates(
             let Some((wide, own)) = lanes.chunk_masks(i, x, y) else {
                 break;
             };
-            let left = b - i;
-            let valid = if left >= LANES {
-                u32::MAX
-            } else {
-                (1u32 << left) - 1
-            };
+            let valid = valid_lanes(b - i);
             let hits = wide & valid;
             inside |= own & hits;
             for j in 0..LANES {
@@ -1647,12 +1652,7 @@ unsafe fn gather_candidates_avx2(
             let (Some(d), Some(r)) = (dst.get_mut(n..n + LANES), rows.get_mut(n..n + LANES)) else {
                 break;
             };
-            let left = b - i;
-            let valid = if left >= LANES {
-                u32::MAX
-            } else {
-                (1u32 << left) - 1
-            };
+            let valid = valid_lanes(b - i);
             // SAFETY: every pointer read or written is the start of a slice of LANES (8)
             // elements of 4 bytes checked just above (`get`/`get_mut`), so each unaligned
             // 32-byte load or store stays inside it; `LEFT_PACK[hits]` is 8 bytes, the size of
@@ -1689,17 +1689,7 @@ unsafe fn gather_candidates_avx2(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::features::Keypoint;
-    use crate::test_rng::XorShift;
-
-    fn kp(x: f32, y: f32) -> Keypoint {
-        Keypoint {
-            x_px: x,
-            y_px: y,
-            scale_px: 2.0,
-            orientation_rad: 0.0,
-        }
-    }
+    use crate::test_support::{kp, XorShift};
 
     fn pp(map_index: u32, x: f32, y: f32, r: f32) -> ProjectedPoint {
         ProjectedPoint {

@@ -192,18 +192,7 @@ impl RadiusRule {
     /// product is three dot products of `Lᵀ (J A)ᵀ`'s columns.
     #[inline]
     fn pixel_covariance(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> Matrix2<f64> {
-        let row = |a: usize| -> [f64; 6] {
-            let (jx, jy, jz) = (jac[(a, 0)], jac[(a, 1)], jac[(a, 2)]);
-            [
-                jx,
-                jy,
-                jz,
-                pc.y * jz - pc.z * jy,
-                pc.z * jx - pc.x * jz,
-                pc.x * jy - pc.y * jx,
-            ]
-        };
-        let (b0, b1) = (row(0), row(1));
+        let (b0, b1) = (pose_jacobian_row(pc, jac, 0), pose_jacobian_row(pc, jac, 1));
         let (c00, c01, c11) = match &self.factor {
             CovFactor::Cholesky(l) => {
                 // w_a = Lᵀ b_a: w_a[k] = sum over i >= k of L[i][k] b_a[i].
@@ -282,6 +271,22 @@ impl RadiusRule {
             _ => None,
         }
     }
+}
+
+/// Row `a` (0: x, 1: y) of a pixel's Jacobian with respect to the pose perturbation
+/// `ξ = (δt, ω)` of a point at `pc` (camera frame) whose projection Jacobian is `jac`: the row
+/// of `J [I | -[p]×]`, `(j_a, p × j_a)` (`-j_aᵀ[p]× = (p × j_a)ᵀ`).
+#[inline]
+pub(crate) fn pose_jacobian_row(pc: &Vector3<f64>, jac: &Matrix2x3<f64>, a: usize) -> [f64; 6] {
+    let (jx, jy, jz) = (jac[(a, 0)], jac[(a, 1)], jac[(a, 2)]);
+    [
+        jx,
+        jy,
+        jz,
+        pc.y * jz - pc.z * jy,
+        pc.z * jx - pc.x * jz,
+        pc.x * jy - pc.y * jx,
+    ]
 }
 
 /// `a · b`, summed in index order.

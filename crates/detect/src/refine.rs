@@ -21,7 +21,7 @@ use mapdelta_geom::pose::{Camera as CameraFrame, Pose, World};
 use nalgebra::{Matrix2x3, Matrix6, UnitQuaternion, Vector2, Vector3, Vector6};
 
 use crate::error::DetectError;
-use crate::projection::PoseCovariance;
+use crate::projection::{pose_jacobian_row, PoseCovariance};
 
 /// Anything that projects camera-frame points to pixels with a Jacobian (the camera models of
 /// `mapdelta-geom` implement it).
@@ -275,17 +275,8 @@ fn normal_equations<C: CameraProjection>(
             continue;
         };
         let r = c.pixel_px - px;
-        // Row a of J = Jp [I | -[p]x] is (jp_a, p x jp_a).
         for (a, ra) in [(0usize, r.x), (1, r.y)] {
-            let (jx, jy, jz) = (jp[(a, 0)], jp[(a, 1)], jp[(a, 2)]);
-            let row = [
-                jx,
-                jy,
-                jz,
-                p.y * jz - p.z * jy,
-                p.z * jx - p.x * jz,
-                p.x * jy - p.y * jx,
-            ];
+            let row = pose_jacobian_row(&p, &jp, a);
             let mut k = 0;
             for (u, &ru) in row.iter().enumerate() {
                 for &rv in &row[u..] {

@@ -751,8 +751,8 @@ pub fn binomial_llr(k: u32, n: u32, p1: f64, p0: f64) -> f64 {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
-    use crate::features::Keypoint;
     use crate::matching::Match;
+    use crate::test_support::kp;
 
     #[test]
     fn binomial_llr_values() {
@@ -773,15 +773,6 @@ mod tests {
             map_index: f,
             projected_index: f,
             distance_sq: 0,
-        }
-    }
-
-    fn kp(x: f32, y: f32) -> Keypoint {
-        Keypoint {
-            x_px: x,
-            y_px: y,
-            scale_px: 2.0,
-            orientation_rad: 0.0,
         }
     }
 
@@ -908,7 +899,7 @@ mod tests {
     /// Random features and projected points (some outside the image, some not finite), a
     /// random match result, and clusters from a few blobs of unmatched features.
     fn random_frame(seed: u64) -> (FrameFeatures, Vec<ProjectedPoint>, MatchResult) {
-        let mut rng = crate::test_rng::XorShift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+        let mut rng = crate::test_support::XorShift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
         let mut next = move || (rng.next_u64() >> 11) as f32 / (1u64 << 53) as f32;
         let mut keypoints = Vec::new();
         for _ in 0..6 {

@@ -4,8 +4,8 @@
 
 use image::RgbImage;
 use mapdelta_detect::{
-    detect_frame, CamFromWorld, FrameConfig, FrameDetection, FrameDetector, FrameFeatures,
-    Keypoint, PoseUncertainty,
+    CamFromWorld, FrameConfig, FrameDetection, FrameDetector, FrameFeatures, Keypoint,
+    PoseUncertainty,
 };
 use mapdelta_geom::camera::Camera;
 use mapdelta_map::Map;
@@ -155,24 +155,20 @@ pub fn detect(
         .with(|fd| {
             // Never borrowed twice (nothing in `detect` calls back here); were it, a fresh
             // detector would serve the frame instead of a panic.
-            match fd.try_borrow_mut() {
-                Ok(mut fd) => fd.detect(
-                    &det.map,
-                    &det.camera,
-                    cam_from_world,
-                    uncertainty,
-                    features,
-                    &det.frame,
-                ),
-                Err(_) => detect_frame(
-                    &det.map,
-                    &det.camera,
-                    cam_from_world,
-                    uncertainty,
-                    features,
-                    &det.frame,
-                ),
-            }
+            let mut kept = fd.try_borrow_mut().ok();
+            let mut fresh = None;
+            let detector = match kept.as_deref_mut() {
+                Some(d) => d,
+                None => fresh.insert(FrameDetector::new()),
+            };
+            detector.detect(
+                &det.map,
+                &det.camera,
+                cam_from_world,
+                uncertainty,
+                features,
+                &det.frame,
+            )
         })
         .map_err(|e| FrameDrop::new(DropReason::Detect, e.to_string()))?;
     let t = &d.timings;
