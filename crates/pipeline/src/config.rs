@@ -339,8 +339,8 @@ pub struct RefineSection {
     pub second_pass_max_radius_px: f64,
     /// The refined covariance is optimistic; it is multiplied by this before the second pass.
     pub second_pass_covariance_scale: f64,
-    /// The first (wide) pass uses at most this many features, spread over the frame, only to
-    /// feed the refinement; 0 = all.
+    /// The first (wide) pass uses at most this many features (in four windows, see
+    /// `mapdelta_detect::FirstPassPlan`), only to feed the refinement; 0 = all.
     pub first_pass_max_features: usize,
 }
 
