@@ -435,18 +435,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
     // The chain's stages one by one (same code path as detect_frame), thread-CPU time.
     let plan =
         FirstPassPlan::for_frame(&s.camera, &s.features, &cfg).ok_or("no first-pass plan")?;
-    let sub = FrameFeatures {
-        keypoints: plan
-            .features
-            .iter()
-            .map(|&i| s.features.keypoints[i as usize])
-            .collect(),
-        descriptors: plan
-            .features
-            .iter()
-            .map(|&i| s.features.descriptors[i as usize])
-            .collect(),
-    };
+    let sub = plan.select(&s.features);
     let project_windowed = || {
         project_map_in_windows(
             &s.map,
@@ -458,12 +447,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         )
     };
     let (proj_w, projw_wall, projw_cpu) = timed(reps, || Ok(project_windowed()?))?;
-    let searched: Vec<ProjectedPoint> = proj_w
-        .points
-        .iter()
-        .filter(|p| !p.radius_px.is_nan())
-        .copied()
-        .collect();
+    let searched: Vec<ProjectedPoint> = proj_w.with_radius();
     let (sub_matches, sub_wall, sub_cpu) = timed(reps, || {
         Ok(directed_match(
             &searched,

@@ -12,7 +12,7 @@ use crate::features::{FrameFeatures, Keypoint};
 use crate::matching::{MatchConfig, MatchResult, Matcher};
 use crate::projection::{
     project_map_in_windows, project_map_with_covariance, reproject, PoseCovariance,
-    PoseUncertainty, ProjectedPoint, Projection, ProjectionConfig, RadiusMode,
+    PoseUncertainty, ProjectedPoint, Projection, ProjectionConfig, ProjectionStats, RadiusMode,
 };
 use crate::refine::{refine_pose, CamFromWorld, Correspondence, RefineConfig, Refinement};
 use crate::regions::{change_regions, ChangeRegion, RegionConfig};
@@ -47,8 +47,9 @@ pub struct FrameConfig {
     /// all. They are an even spread of the features inside four windows, one around the
     /// centre of each image quadrant, grown until they hold enough features (see
     /// [`FirstPassPlan`]); only map points within reach of the windows get a first-pass
-    /// search radius and take part. If refinement is not accepted, the whole frame is
-    /// projected and matched again with every feature, so the result always covers it.
+    /// search radius and take part. If refinement is not accepted, every projected
+    /// point gets its radius and the frame is matched again with every feature, so the result
+    /// always covers it.
     pub first_pass_max_features: usize,
 }
 
@@ -228,6 +229,24 @@ impl FirstPassPlan {
             features,
         }
     }
+
+    /// The first pass's features out of the frame's `features` (those the plan was made for;
+    /// an index past their end is left out).
+    pub fn select(&self, features: &FrameFeatures) -> FrameFeatures {
+        let pick = |i: &u32| {
+            let i = *i as usize;
+            features
+                .keypoints
+                .get(i)
+                .copied()
+                .zip(features.descriptors.get(i).copied())
+        };
+        let (keypoints, descriptors) = self.features.iter().filter_map(pick).unzip();
+        FrameFeatures {
+            keypoints,
+            descriptors,
+        }
+    }
 }
 
 fn micros(since: Instant) -> u64 {
@@ -343,12 +362,7 @@ impl FrameDetector {
                     &cfg.projection,
                     &plan.searched_px,
                 )?;
-                let searched = p
-                    .points
-                    .iter()
-                    .filter(|q| !q.radius_px.is_nan())
-                    .copied()
-                    .collect();
+                let searched = p.with_radius();
                 (p, Some(searched))
             }
             None => (
@@ -362,18 +376,10 @@ impl FrameDetector {
         let t = Instant::now();
         let (first_features, first_index): (std::borrow::Cow<'_, FrameFeatures>, Option<&[u32]>) =
             if let Some(plan) = &plan {
-                let idx = &plan.features;
-                let sub = FrameFeatures {
-                    keypoints: idx
-                        .iter()
-                        .filter_map(|&i| features.keypoints.get(i as usize).copied())
-                        .collect(),
-                    descriptors: idx
-                        .iter()
-                        .filter_map(|&i| features.descriptors.get(i as usize).copied())
-                        .collect(),
-                };
-                (std::borrow::Cow::Owned(sub), Some(idx.as_slice()))
+                (
+                    std::borrow::Cow::Owned(plan.select(features)),
+                    Some(plan.features.as_slice()),
+                )
             } else {
                 (std::borrow::Cow::Borrowed(features), None)
             };
@@ -428,8 +434,17 @@ impl FrameDetector {
         }
         if plan.is_some() && !second_pass {
             // Refinement failed: the final result must cover every feature and every point.
+            // The windowed projection already holds every point that passed the frustum,
+            // visibility and image tests; re-projecting it from the same pose gives each its
+            // radius (the same points, pixels and radii as a full projection), and the
+            // counters stay those of the frustum walk.
             let t = Instant::now();
-            projection = project_map_with_covariance(map, camera, reported, &cov, &cfg.projection)?;
+            let stats = ProjectionStats {
+                without_radius: 0,
+                ..projection.stats
+            };
+            projection = reproject(&projection, map, camera, reported, &cov, &cfg.projection)?;
+            projection.stats = stats;
             timings.projection_us += micros(t);
             let t = Instant::now();
             matches = matcher.run(

@@ -746,6 +746,18 @@ pub struct Projection {
     pub stats: ProjectionStats,
 }
 
+impl Projection {
+    /// The points that have a search radius (all of them except, after
+    /// [`project_map_in_windows`], those outside its windows), in order.
+    pub fn with_radius(&self) -> Vec<ProjectedPoint> {
+        self.points
+            .iter()
+            .filter(|p| !p.radius_px.is_nan())
+            .copied()
+            .collect()
+    }
+}
+
 #[cfg(test)]
 /// `cos(a + b)` from `cos a` (a in [0, π]) and `b >= 0`; `-1` once `a + b >= π` (so every
 /// direction passes the `cos θ >= cos(a + b)` test).

@@ -408,6 +408,16 @@ fn detect_frame_chain_on_an_unchanged_view() {
     let fr = fb.refinement.as_ref().expect("refinement ran");
     assert!(!fr.accepted && !fb.second_pass, "{:?}", fr.outcome);
     assert_eq!(fb.pose, reported, "the reported pose is kept");
+    // The final projection is the full one from the reported pose, counters included.
+    let cov =
+        PoseCovariance::from_uncertainty(&PoseUncertainty::CDGNSS, &reported.rotation_matrix())
+            .expect("cov");
+    let full = project_map_with_covariance(&map, &fx.camera, &reported, &cov, &strict.projection)
+        .expect("project");
+    assert_eq!(
+        fb.projection, full,
+        "fallback projection = a full projection"
+    );
     assert!(fb.first_pass_matches < 100, "{}", fb.first_pass_matches);
     let single = directed_match(
         &fb.projection.points,
@@ -519,24 +529,8 @@ fn planned_first_pass_pairs_as_a_pass_over_every_point() {
         full.points.len() - with_radius
     );
     assert_eq!(counters_but_radius(&windowed), counters_but_radius(&full));
-    let sub = FrameFeatures {
-        keypoints: plan
-            .features
-            .iter()
-            .map(|&i| features.keypoints[i as usize])
-            .collect(),
-        descriptors: plan
-            .features
-            .iter()
-            .map(|&i| features.descriptors[i as usize])
-            .collect(),
-    };
-    let searched: Vec<ProjectedPoint> = windowed
-        .points
-        .iter()
-        .filter(|p| !p.radius_px.is_nan())
-        .copied()
-        .collect();
+    let sub = plan.select(&features);
+    let searched: Vec<ProjectedPoint> = windowed.with_radius();
     let pairs = |points: &[ProjectedPoint], r: &MatchResult| -> Vec<(u32, u32, u32)> {
         r.matches
             .iter()
