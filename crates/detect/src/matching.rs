@@ -1540,15 +1540,12 @@ enum GatherKernel {
 impl GatherKernel {
     /// The widest form this CPU runs.
     fn best_available() -> GatherKernel {
+        // The distance kernels' (cached) AVX2 check, and POPCNT (std caches that one).
         #[cfg(target_arch = "x86_64")]
+        if crate::distance::Kernel::best_available() == crate::distance::Kernel::Avx2
+            && std::arch::is_x86_feature_detected!("popcnt")
         {
-            static AVX2: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-            if *AVX2.get_or_init(|| {
-                std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("popcnt")
-            }) {
-                return GatherKernel::Avx2;
-            }
+            return GatherKernel::Avx2;
         }
         GatherKernel::Portable
     }

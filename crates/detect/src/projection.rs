@@ -134,9 +134,6 @@ struct RadiusRule {
     kp_var: f64,
     /// How [`RadiusRule::pixel_covariance`] reduces the pose covariance.
     factor: CovFactor,
-    /// The Cholesky factor in single precision, as [`CholeskyLanes`] uses it (zeros when
-    /// there is none).
-    l32: [[f32; 6]; 6],
 }
 
 /// The pose covariance as [`RadiusRule::pixel_covariance`] uses it, symmetrised as the block
@@ -144,8 +141,12 @@ struct RadiusRule {
 #[derive(Debug, Clone, Copy)]
 enum CovFactor {
     /// Row-major lower Cholesky factor `L` (`Σ = L Lᵀ`) of a positive-definite covariance:
-    /// `J Σ Jᵀ = (Lᵀ Bᵀ)ᵀ (Lᵀ Bᵀ)`, 2 x 21 products for `Lᵀ Bᵀ`.
-    Cholesky([[f64; 6]; 6]),
+    /// `J Σ Jᵀ = (Lᵀ Bᵀ)ᵀ (Lᵀ Bᵀ)`, 2 x 21 products for `Lᵀ Bᵀ`; and `L` in single precision,
+    /// as [`CholeskyLanes`] uses it.
+    Cholesky {
+        l: [[f64; 6]; 6],
+        l32: [[f32; 6]; 6],
+    },
     /// The symmetrised matrix itself (semi-definite, indefinite or not finite).
     Full([[f64; 6]; 6]),
 }
@@ -169,20 +170,17 @@ impl RadiusRule {
         // up to rounding; Cholesky reads the lower triangle).
         let sym = (sym + sym.transpose()) * 0.5;
         let factor = match sym.cholesky() {
-            Some(ch) if sym.iter().all(|v| v.is_finite()) => CovFactor::Cholesky(rows(&ch.l())),
-            _ => CovFactor::Full(rows(&sym)),
-        };
-        let l32 = match &factor {
-            CovFactor::Cholesky(l) => {
-                std::array::from_fn(|i| std::array::from_fn(|j| l[i][j] as f32))
+            Some(ch) if sym.iter().all(|v| v.is_finite()) => {
+                let l = rows(&ch.l());
+                let l32 = std::array::from_fn(|i| std::array::from_fn(|j| l[i][j] as f32));
+                CovFactor::Cholesky { l, l32 }
             }
-            CovFactor::Full(_) => [[0.0; 6]; 6],
+            _ => CovFactor::Full(rows(&sym)),
         };
         RadiusRule {
             mode: *mode,
             kp_var,
             factor,
-            l32,
         }
     }
 
@@ -194,7 +192,7 @@ impl RadiusRule {
     fn pixel_covariance(&self, pc: &Vector3<f64>, jac: &Matrix2x3<f64>) -> Matrix2<f64> {
         let (b0, b1) = (pose_jacobian_row(pc, jac, 0), pose_jacobian_row(pc, jac, 1));
         let (c00, c01, c11) = match &self.factor {
-            CovFactor::Cholesky(l) => {
+            CovFactor::Cholesky { l, .. } => {
                 // w_a = Lᵀ b_a: w_a[k] = sum over i >= k of L[i][k] b_a[i].
                 let mut w0 = [0.0; 6];
                 let mut w1 = [0.0; 6];
@@ -254,7 +252,7 @@ impl RadiusRule {
     fn lanes(&self) -> Option<CholeskyLanes<'_>> {
         match (&self.factor, self.mode) {
             (
-                CovFactor::Cholesky(_),
+                CovFactor::Cholesky { l32, .. },
                 RadiusMode::FromCovariance {
                     sigma_factor,
                     min_radius_px,
@@ -262,7 +260,7 @@ impl RadiusRule {
                     ..
                 },
             ) => Some(CholeskyLanes {
-                l: &self.l32,
+                l: l32,
                 kp_var: self.kp_var as f32,
                 sigma_factor: sigma_factor as f32,
                 min_radius_px: min_radius_px as f32,
@@ -1247,7 +1245,7 @@ mod tests {
             };
             let rule = RadiusRule::new(&mode, &cov);
             match rule.factor {
-                CovFactor::Cholesky(_) => factored += 1,
+                CovFactor::Cholesky { .. } => factored += 1,
                 CovFactor::Full(_) => unfactored += 1,
             }
             for _ in 0..300 {
