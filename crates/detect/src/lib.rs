@@ -7,6 +7,7 @@
 //! refinement re-estimates the pose from the matches and a second, tighter pass follows;
 //! [`regions`] clusters what stayed unmatched.
 
+mod bucket;
 pub mod distance;
 pub mod error;
 pub mod features;

@@ -16,6 +16,7 @@
 //!    the smallest distance wins (ties: the lower feature index); the others are unmatched
 //!    with reason [`UnmatchedReason::LostConflict`].
 
+use crate::bucket::bucket_sort_into;
 use crate::distance::{best_two, distances_sq_into_prefetching, prefetch_descriptor, Descriptor};
 use crate::error::DetectError;
 use crate::features::FrameFeatures;
@@ -284,26 +285,13 @@ fn counting_sort_into(
     counts: &mut Vec<u32>,
     out: &mut Vec<u32>,
 ) {
-    counts.clear();
-    counts.resize(n_keys + 1, 0);
-    for &(_, k) in keys {
-        if let Some(c) = counts.get_mut(k + 1) {
-            *c += 1;
-        }
-    }
-    for i in 1..counts.len() {
-        counts[i] += counts[i - 1];
-    }
-    out.clear();
-    out.resize(keys.len(), 0);
-    for &(item, k) in keys {
-        if let Some(slot) = counts.get_mut(k) {
-            if let Some(o) = out.get_mut(*slot as usize) {
-                *o = item;
-            }
-            *slot += 1;
-        }
-    }
+    bucket_sort_into(
+        n_keys,
+        keys.iter().map(|&(item, k)| (k, item)),
+        0,
+        counts,
+        out,
+    );
 }
 
 /// Cell size and counts of a grid over `[x_min, x_max] x [y_min, y_max]` (non-empty bounds):

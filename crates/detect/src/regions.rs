@@ -28,6 +28,7 @@
 use image::RgbImage;
 use mapdelta_dbscan::{Clustering, Dbscan, DbscanParams};
 
+use crate::bucket::bucket_sort_into;
 use crate::error::DetectError;
 use crate::features::FrameFeatures;
 use crate::matching::{MatchResult, UnmatchedReason};
@@ -625,36 +626,22 @@ impl RowBands {
     ) -> RowBands {
         let bands = bands.max(1);
         let inv_band = 1.0 / band_px;
-        let band_of = |y: f32| band_index(y, inv_band, bands);
-        let mut starts = vec![0u32; bands + 1];
-        for it in items.clone().filter(|it| it.y_px.is_finite()) {
-            if let Some(c) = starts.get_mut(band_of(it.y_px) + 1) {
-                *c += 1;
-            }
-        }
-        for b in 1..starts.len() {
-            starts[b] += starts[b - 1];
-        }
-        let n = starts.last().copied().unwrap_or(0) as usize;
-        let mut next = starts.clone();
-        let mut sorted = vec![
-            BandItem {
-                x_px: f32::NAN,
-                y_px: f32::NAN,
-                depth_m: f32::NAN,
-                flag: false,
-            };
-            n
-        ];
-        for it in items.filter(|it| it.y_px.is_finite()) {
-            let Some(slot) = next.get_mut(band_of(it.y_px)) else {
-                continue;
-            };
-            if let Some(dst) = sorted.get_mut(*slot as usize) {
-                *dst = it;
-            }
-            *slot += 1;
-        }
+        let nan = BandItem {
+            x_px: f32::NAN,
+            y_px: f32::NAN,
+            depth_m: f32::NAN,
+            flag: false,
+        };
+        let (mut starts, mut sorted) = (Vec::new(), Vec::new());
+        bucket_sort_into(
+            bands,
+            items
+                .filter(|it| it.y_px.is_finite())
+                .map(|it| (band_index(it.y_px, inv_band, bands), it)),
+            nan,
+            &mut starts,
+            &mut sorted,
+        );
         RowBands {
             band_px,
             starts,
