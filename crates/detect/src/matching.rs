@@ -2134,6 +2134,14 @@ mod tests {
                 (x, y)
             });
         }
+        // Where the CPU has AVX2, that form is among those compared (not only the portable one
+        // with itself).
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("popcnt")
+        {
+            assert!(GatherKernel::available().contains(&GatherKernel::Avx2));
+        }
         let mut compared = 0;
         for kernel in GatherKernel::available() {
             for &(x, y) in &probes {
