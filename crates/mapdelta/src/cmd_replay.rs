@@ -114,8 +114,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     });
     if args.eval {
         let gt_path = args.flight.join("ground_truth.json");
-        let gt = GroundTruth::from_file(&gt_path).map_err(anyhow::Error::msg)?;
-        let dets = read_detections(&args.out).map_err(anyhow::Error::msg)?;
+        let gt = GroundTruth::from_file(&gt_path).context("reading the ground truth")?;
+        let dets = read_detections(&args.out).context("reading the detections back")?;
         let s = score(&gt, &dets, 0.5);
         println!("score (IoU >= 0.5): {s}");
         json["score"] = serde_json::json!({

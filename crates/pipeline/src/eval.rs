@@ -9,7 +9,7 @@
 //! change frames; false regions are reported per change-free frame.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -50,11 +50,38 @@ pub struct GtObject {
     pub ignore: bool,
 }
 
+/// Why `ground_truth.json` could not be read.
+#[derive(Debug, thiserror::Error)]
+pub enum GroundTruthError {
+    /// The file could not be read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// The file is not ground truth (the cause names line and column).
+    #[error("{}: {source}", path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// Cause.
+        source: serde_json::Error,
+    },
+}
+
 impl GroundTruth {
     /// Reads `ground_truth.json`.
-    pub fn from_file(path: &Path) -> Result<Self, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))
+    pub fn from_file(path: &Path) -> Result<Self, GroundTruthError> {
+        let text = std::fs::read_to_string(path).map_err(|source| GroundTruthError::Io {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        serde_json::from_str(&text).map_err(|source| GroundTruthError::Parse {
+            path: path.to_path_buf(),
+            source,
+        })
     }
 }
 

@@ -4,9 +4,10 @@
 //! the track's accumulated evidence.
 //!
 //! Invariants: the model and the policy are loaded and checked when the pipeline starts (a
-//! missing or wrong model is an error then, not at the first frame); each compute worker owns
-//! its [`Labeller`] (tract plans are not shared); a region without a 3D position starts a
-//! track of its own (it cannot be recognised again).
+//! missing or wrong model is an error then, not at the first frame); one [`Labeller`] is
+//! owned by the ordered stage after compute (`crate::finish`), so the change tracks see every
+//! frame in processing order whatever the number of compute workers; a region without a 3D
+//! position starts a track of its own (it cannot be recognised again).
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -62,9 +63,9 @@ pub enum LabelError {
     },
 }
 
-/// What every worker's [`Labeller`] is built from: the checked classifier config and the
-/// compiled policy. Building it loads the model once (so a bad model fails at start); that
-/// classifier goes to the first worker.
+/// What a [`Labeller`] is built from: the checked classifier config and the compiled
+/// policy. Building it loads the model once (so a bad model fails at start); that classifier
+/// goes to the first labeller.
 #[derive(Debug)]
 pub struct LabellerSetup {
     config: ClassifierConfig,
@@ -108,7 +109,8 @@ impl LabellerSetup {
         }))
     }
 
-    /// A labeller for one compute worker (the first gets the classifier loaded at start).
+    /// A labeller with its own classifier and tracks (the first gets the classifier loaded
+    /// at start).
     pub fn labeller(&self) -> Result<Labeller, LabelError> {
         let reuse = self.first.lock().ok().and_then(|mut g| g.take());
         let classifier = match reuse {
@@ -131,7 +133,7 @@ struct Track {
     evidence: ChangeTrack,
 }
 
-/// A worker's classifier, the policy and the change tracks it has seen.
+/// A classifier, the policy and the change tracks seen so far.
 #[derive(Debug)]
 pub struct Labeller {
     classifier: Classifier,

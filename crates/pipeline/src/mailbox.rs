@@ -18,6 +18,8 @@ use crate::config::OverloadPolicy;
 struct State<T> {
     items: VecDeque<T>,
     closed: bool,
+    /// Items taken so far (the next take's number).
+    taken: u64,
 }
 
 /// A bounded multi-producer multi-consumer mailbox (see the module docs).
@@ -52,6 +54,7 @@ impl<T> Mailbox<T> {
             state: Mutex::new(State {
                 items: VecDeque::new(),
                 closed: false,
+                taken: 0,
             }),
             items_ready: Notify::new(),
             room_ready: Notify::new(),
@@ -121,6 +124,12 @@ impl<T> Mailbox<T> {
 
     /// The oldest waiting item; waits for one. `None` once closed and empty.
     pub async fn take(&self) -> Option<T> {
+        self.take_numbered().await.map(|(_, it)| it)
+    }
+
+    /// Like [`Mailbox::take`], with the item's number in take order (0, 1, 2, ... over all
+    /// takers), so that results computed in parallel can be put back in that order.
+    pub async fn take_numbered(&self) -> Option<(u64, T)> {
         loop {
             let notified = self.items_ready.notified();
             tokio::pin!(notified);
@@ -128,6 +137,8 @@ impl<T> Mailbox<T> {
             {
                 let mut s = self.lock();
                 if let Some(it) = s.items.pop_front() {
+                    let number = s.taken;
+                    s.taken += 1;
                     let more = !s.items.is_empty();
                     drop(s);
                     self.room_ready.notify_one();
@@ -135,7 +146,7 @@ impl<T> Mailbox<T> {
                         // Pass the wake-up on so a second taker does not sleep on an item.
                         self.items_ready.notify_one();
                     }
-                    return Some(it);
+                    return Some((number, it));
                 }
                 if s.closed {
                     return None;
@@ -274,5 +285,23 @@ mod tests {
         }
         got.sort();
         assert_eq!(got, vec![Some(1), Some(2)]);
+    }
+
+    #[tokio::test(start_paused = true)]
+    async fn takes_are_numbered_in_take_order_across_takers() {
+        let m = Arc::new(Mailbox::new(4, OverloadPolicy::NewestWins));
+        for i in 0..6 {
+            m.put(i).await;
+        }
+        // 0 and 1 were displaced; numbers count takes, not puts.
+        assert_eq!(timeout(T, m.take_numbered()).await, Ok(Some((0, 2))));
+        let m2 = m.clone();
+        let other = tokio::spawn(async move { m2.take_numbered().await });
+        assert_eq!(
+            timeout(T, other).await.expect("no timeout").ok(),
+            Some(Some((1, 3)))
+        );
+        assert_eq!(timeout(T, m.take()).await, Ok(Some(4)));
+        assert_eq!(timeout(T, m.take_numbered()).await, Ok(Some((3, 5))));
     }
 }

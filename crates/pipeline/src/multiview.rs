@@ -6,9 +6,10 @@
 //! exactly once (from [`ParallaxWindow::push`] when the next frame arrives, or from
 //! [`ParallaxWindow::flush`] at the end of the stream); a neighbour further than
 //! `max_neighbour_gap_us` away in exposure time is not used. The window holds at most two
-//! frames' features (a few MB) and, when annotating, one decoded image.
+//! frames' features (a few MB) and, when classifying or annotating, one decoded image. It is
+//! one ordered stage after the compute workers (`crate::finish`), so with several workers
+//! the neighbours are still the previous and the next frame in processing order.
 
-use std::path::Path;
 use std::time::Instant;
 
 use image::RgbImage;
@@ -16,9 +17,8 @@ use mapdelta_detect::parallax::{find_objects, View};
 use mapdelta_detect::ProjectedPoint;
 
 use crate::counters::{micros, Stage};
-use crate::labels::Labeller;
 use crate::sink::{FrameResult, RegionOut};
-use crate::stages::{draw_boxes, Detector};
+use crate::stages::{Detector, FrameWithImage};
 
 /// A processed frame waiting for its successor.
 #[derive(Debug)]
@@ -53,26 +53,19 @@ impl ParallaxWindow {
         &mut self,
         det: &Detector<D>,
         frame: HeldFrame,
-        labeller: Option<&mut Labeller>,
-        annotate_dir: Option<&Path>,
-    ) -> Option<FrameResult> {
+    ) -> Option<FrameWithImage> {
         let out = self.pending.take().map(|held| {
             let next = Some((&frame.view, frame.time_us()));
-            self.finish(det, held, next, labeller, annotate_dir)
+            self.finish(det, held, next)
         });
         self.pending = Some(frame);
         out
     }
 
     /// End of stream: the waiting frame, tested against its previous frame only.
-    pub fn flush<D: AsRef<[u8]>>(
-        &mut self,
-        det: &Detector<D>,
-        labeller: Option<&mut Labeller>,
-        annotate_dir: Option<&Path>,
-    ) -> Option<FrameResult> {
+    pub fn flush<D: AsRef<[u8]>>(&mut self, det: &Detector<D>) -> Option<FrameWithImage> {
         let held = self.pending.take()?;
-        Some(self.finish(det, held, None, labeller, annotate_dir))
+        Some(self.finish(det, held, None))
     }
 
     fn finish<D: AsRef<[u8]>>(
@@ -80,9 +73,7 @@ impl ParallaxWindow {
         det: &Detector<D>,
         held: HeldFrame,
         next: Option<(&View, u64)>,
-        labeller: Option<&mut Labeller>,
-        annotate_dir: Option<&Path>,
-    ) -> FrameResult {
+    ) -> FrameWithImage {
         let HeldFrame {
             mut result,
             view,
@@ -149,25 +140,7 @@ impl ParallaxWindow {
             }
         }
         result.times.add(Stage::Parallax, micros(t.elapsed()));
-        if let (Some(l), Some(rgb)) = (labeller, rgb.as_ref()) {
-            let t = Instant::now();
-            l.label(rgb, &mut result.regions);
-            result.times.add(Stage::Classify, micros(t.elapsed()));
-        }
-        if let (Some(dir), Some(mut rgb)) = (annotate_dir, rgb) {
-            let t = Instant::now();
-            let boxes: Vec<[f32; 4]> = result.regions.iter().map(|r| r.bbox_px).collect();
-            let path = dir.join(format!("{:04}.png", result.seq));
-            draw_boxes(&mut rgb, &boxes, [255, 0, 0], 3);
-            match rgb.save(&path) {
-                Ok(()) => result.annotated = Some(path),
-                Err(e) => {
-                    tracing::warn!(path = %path.display(), error = %e, "annotated image not written")
-                }
-            }
-            result.times.add(Stage::Annotate, micros(t.elapsed()));
-        }
         self.previous = Some((view, now_us));
-        result
+        FrameWithImage { result, rgb }
     }
 }

@@ -1,18 +1,23 @@
 //! The running pipeline: stages as tasks connected by bounded channels, heavy compute on a
 //! dedicated, named thread pool, the overload policy in front of the compute stage, and the
-//! replay of a recorded flight.
+//! replay of a recorded flight. I/O happens only at the ends: the source reads the image
+//! bytes, the sinks write records and images.
 //!
 //! ```text
-//!  frame source ──(bounded mpsc)──► pair ──► Mailbox (newest wins) ──► compute workers ──(bounded mpsc)──► sink
-//!                                    ▲                                 (rayon pool "mapdelta-compute-N":
-//!  MAVLink ingest ──► Telemetry (mutex, brief locks; watch of progress)   read, decode, SIFT, project,
-//!                                                                         match, refine, regions, annotate)
+//!  source (reads bytes) ─(mpsc)─► pair ─► Mailbox (newest wins) ─► compute workers ─(mpsc)─► finish ─(mpsc)─► sinks
+//!                                  ▲                               decode, SIFT, project,     multi-view,    records (JSONL),
+//!  MAVLink ingest ─► Telemetry ────┘                               match, refine, regions     classify,      annotated PNGs
+//!   (mutex, brief locks; watch of progress)                        (pool "mapdelta-compute-N") draw boxes
+//!                                                                                              (in order)
 //! ```
 //!
-//! The ingest task only takes the telemetry lock for one message at a time and never waits on
-//! any other stage, so MAVLink ingest is never blocked by frames. Each frame carries a
-//! `tracing` span (created at the source) through every stage; stage durations are recorded
-//! per frame ([`StageTimes`]) and summarised as medians ([`StageStats`]).
+//! [`run_pipeline`] composes the stage functions: `pair_stage`, `compute_stage` (one per
+//! [`Worker`]), `finish_stage` ([`Finisher`], one, in the order the workers took the frames)
+//! and `sink_stage`. The ingest task only takes the telemetry lock for one message at a time
+//! and never waits on any other stage, so MAVLink ingest is never blocked by frames. Each
+//! frame carries a `tracing` span (created at the source) through every stage; stage
+//! durations are recorded per frame ([`StageTimes`]) and summarised as medians
+//! ([`StageStats`]).
 
 use std::panic::AssertUnwindSafe;
 use std::path::PathBuf;
@@ -25,24 +30,19 @@ use mapdelta_mav::ingest::IngestStats;
 use mapdelta_mav::message::{StampedMessage, VehicleTime};
 use mapdelta_mav::tlog::{TlogReaderConfig, TlogStats};
 use mapdelta_mav::{IngestConfig, PairedFrame, PoseReject, RigConfig, TelemetryState};
-use mapdelta_sift::Extractor;
 use tokio::sync::{mpsc, oneshot, watch};
 use tokio::time::Instant;
 use tracing::Instrument as _;
 
 use crate::config::{OverloadPolicy, PipelineConfig};
-use crate::counters::{
-    micros, CounterSnapshot, Counters, DropReason, Stage, StageStats, StageTimes,
-};
-use crate::labels::{Labeller, LabellerSetup};
+use crate::counters::{micros, CounterSnapshot, Counters, DropReason, Stage, StageStats, StageTimes};
+use crate::finish::{Finisher, Reorder};
+use crate::labels::{LabelError, LabellerSetup};
 use crate::mailbox::{Mailbox, PutOutcome};
-use crate::multiview::{HeldFrame, ParallaxWindow};
-use crate::sink::{DetectionSink, FrameResult, RegionOut, SinkError};
-use crate::source::{FlightDir, FrameData, FrameTime, SourceError, SourceFrame};
-use crate::stages::{
-    decode_frame, detect, draw_boxes, extract_features, Detector, FrameDrop, PoseSource,
-};
-use mapdelta_detect::parallax::View;
+use crate::sink::{DetectionSink, FrameResult, ImageSink, PngDirSink, SinkError};
+use crate::source::{FlightDir, FrameBytes, FrameTime, SourceError, SourceFrame};
+use crate::stages::{Detector, FrameDrop, FrameWithImage};
+use crate::worker::{Computed, Worker};
 
 /// A pipeline failure (not a per-frame drop: those are counted).
 #[derive(Debug, thiserror::Error)]
@@ -55,13 +55,13 @@ pub enum PipelineError {
     Sink(#[from] SinkError),
     /// A compute thread pool could not be created.
     #[error("cannot create the compute thread pool: {0}")]
-    Pool(String),
+    Pool(#[source] rayon::ThreadPoolBuildError),
     /// SIFT options were refused.
     #[error("SIFT: {0}")]
-    Sift(String),
+    Sift(#[source] mapdelta_sift::SiftError),
     /// The classifier or the map-update policy could not be loaded.
     #[error("classifier: {0}")]
-    Classify(String),
+    Classify(#[from] LabelError),
     /// A compute job panicked (a bug: reported, the pipeline stops).
     #[error("a compute job panicked on frame {seq}")]
     Panicked {
@@ -70,7 +70,7 @@ pub enum PipelineError {
     },
     /// A stage task failed to join.
     #[error("pipeline task failed: {0}")]
-    Join(String),
+    Join(#[from] tokio::task::JoinError),
 }
 
 /// A dedicated, named thread pool for heavy compute, awaited from async code without blocking
@@ -88,7 +88,7 @@ impl ComputePool {
             .num_threads(threads.max(1))
             .thread_name(move |i| format!("{prefix}-{i}"))
             .build()
-            .map_err(|e| PipelineError::Pool(e.to_string()))?;
+            .map_err(PipelineError::Pool)?;
         Ok(Self { pool })
     }
 
@@ -103,6 +103,21 @@ impl ComputePool {
             let _ = tx.send(r.ok());
         });
         rx.await.ok().flatten()
+    }
+
+    /// Runs `f` on the pool with `state` moved in, and hands the state back with the result
+    /// (how a stage's scratch state travels to the pool thread); `None` if it panicked (the
+    /// state is lost).
+    pub async fn run_with<S: Send + 'static, R: Send + 'static>(
+        &self,
+        mut state: S,
+        f: impl FnOnce(&mut S) -> R + Send + 'static,
+    ) -> Option<(S, R)> {
+        self.run(move || {
+            let r = f(&mut state);
+            (state, r)
+        })
+        .await
     }
 }
 
@@ -154,11 +169,11 @@ impl Telemetry {
         self.lock().stats()
     }
 
-    fn ready_for(&self, frame: &SourceFrame, rig: &RigConfig) -> bool {
+    fn ready_for(&self, seq: u32, time: FrameTime, rig: &RigConfig) -> bool {
         let s = self.lock();
-        let trigger = match frame.time {
+        let trigger = match time {
             FrameTime::Stamped(t) => VehicleTime::from_time_usec(t),
-            FrameTime::Trigger => match s.trigger_time(frame.seq) {
+            FrameTime::Trigger => match s.trigger_time(seq) {
                 Ok(t) => t,
                 Err(_) => return false,
             },
@@ -171,18 +186,20 @@ impl Telemetry {
         exposure.is_some_and(|e| s.pose_settled(e))
     }
 
-    /// Pairs a frame with a pose: waits (up to `max_wait`) until telemetry newer than the
-    /// exposure has arrived, so the pose is interpolated, then pairs or rejects with a reason.
+    /// Pairs frame `seq` (exposure found by `time`) with a pose: waits (up to `max_wait`)
+    /// until telemetry newer than the exposure has arrived, so the pose is interpolated, then
+    /// pairs or rejects with a reason.
     pub async fn pair(
         &self,
-        frame: &SourceFrame,
+        seq: u32,
+        time: FrameTime,
         rig: &RigConfig,
         max_wait: Duration,
     ) -> Result<PairedFrame, PoseReject> {
         let deadline = Instant::now() + max_wait;
         let mut rx = self.progress.subscribe();
         loop {
-            if self.ready_for(frame, rig) || rx.borrow_and_update().finished {
+            if self.ready_for(seq, time, rig) || rx.borrow_and_update().finished {
                 break;
             }
             match tokio::time::timeout_at(deadline, rx.changed()).await {
@@ -191,9 +208,9 @@ impl Telemetry {
             }
         }
         let s = self.lock();
-        match frame.time {
-            FrameTime::Stamped(t) => s.pair_frame(frame.seq, t, rig),
-            FrameTime::Trigger => s.pair_trigger(frame.seq, rig),
+        match time {
+            FrameTime::Stamped(t) => s.pair_frame(seq, t, rig),
+            FrameTime::Trigger => s.pair_trigger(seq, rig),
         }
     }
 }
@@ -201,15 +218,15 @@ impl Telemetry {
 /// A frame entering the pipeline, with its span.
 #[derive(Debug)]
 pub struct Incoming {
-    /// The frame.
-    pub frame: SourceFrame,
+    /// The frame, its image bytes read by the source.
+    pub frame: FrameBytes,
     /// Its span (carried through every stage).
     pub span: tracing::Span,
 }
 
 impl Incoming {
-    /// Wraps a source frame, creating its span.
-    pub fn new(frame: SourceFrame) -> Self {
+    /// Wraps a source's frame, creating its span.
+    pub fn new(frame: FrameBytes) -> Self {
         let time_usec = match frame.time {
             FrameTime::Stamped(t) => t,
             FrameTime::Trigger => 0,
@@ -222,7 +239,7 @@ impl Incoming {
 /// A paired frame waiting for compute.
 #[derive(Debug)]
 struct Job {
-    frame: SourceFrame,
+    frame: FrameBytes,
     paired: PairedFrame,
     span: tracing::Span,
     times: StageTimes,
@@ -238,7 +255,7 @@ pub struct PipelineParts<D: AsRef<[u8]>> {
     pub rig: Arc<RigConfig>,
     /// Configuration (checked).
     pub cfg: PipelineConfig,
-    /// Write annotated PNGs here.
+    /// Write annotated PNGs here (the image sink, [`PngDirSink`]; the directory must exist).
     pub annotate_dir: Option<PathBuf>,
     /// The classify stage (`None`: regions stay unlabelled). Load it with
     /// [`LabellerSetup::load`] before starting, so a bad model fails at start.
@@ -254,284 +271,268 @@ pub struct RunStats {
     pub stages: StageStats,
 }
 
-fn compute_job<D: AsRef<[u8]>>(
-    det: &Detector<D>,
-    extractor: &mut Extractor,
-    job: Job,
-    labeller: Option<&mut Labeller>,
-    annotate_dir: Option<&std::path::Path>,
-    require_size: bool,
-) -> Result<Computed, FrameDrop> {
-    let Job {
-        frame,
-        paired,
-        mut times,
-        ..
-    } = job;
-    let start = std::time::Instant::now();
-    let decoded = times.time(Stage::Decode, || {
-        let bytes = match &frame.data {
-            FrameData::File(p) => std::fs::read(p)
-                .map_err(|e| FrameDrop::new(DropReason::Read, format!("{}: {e}", p.display())))?,
-            FrameData::Encoded(b) => b.clone(),
-        };
-        let size = require_size.then(|| (det.camera.width_px(), det.camera.height_px()));
-        decode_frame(&bytes, size)
-    })?;
-    let features = times.time(Stage::Extract, || {
-        extract_features(extractor, &decoded.grey)
-    })?;
-    let uncertainty = mapdelta_detect::PoseUncertainty {
-        sigma_position_enu_m: paired.camera.sigma_center_enu_m.into(),
-        sigma_attitude_rad: paired.camera.sigma_attitude_rad,
-    };
-    let outcome = detect(
-        det,
-        &paired.camera.cam_from_world,
-        &uncertainty,
-        &features,
-        &mut times,
-    )?;
-    let hold = det.parallax.is_some();
-    let mut regions: Vec<RegionOut> = outcome
-        .regions
-        .iter()
-        .map(|r| RegionOut::new(r.bbox_px, r.feature_count, r.score, r.density))
-        .collect();
-    let mut annotated = None;
-    let mut keep_rgb = None;
-    if hold {
-        // Classified and drawn when the multi-view stage has the final regions.
-        if annotate_dir.is_some() || labeller.is_some() {
-            keep_rgb = Some(decoded.rgb);
-        }
-    } else {
-        if let Some(l) = labeller {
-            times.time(Stage::Classify, || l.label(&decoded.rgb, &mut regions));
-        }
-        if let Some(dir) = annotate_dir {
-            let boxes: Vec<[f32; 4]> = regions.iter().map(|r| r.bbox_px).collect();
-            let path = dir.join(format!("{:04}.png", frame.seq));
-            let mut rgb = decoded.rgb;
-            let r = times.time(Stage::Annotate, || {
-                draw_boxes(&mut rgb, &boxes, [255, 0, 0], 3);
-                rgb.save(&path)
-            });
-            match r {
-                Ok(()) => annotated = Some(path),
-                Err(e) => {
-                    tracing::warn!(path = %path.display(), error = %e, "annotated image not written")
-                }
-            }
-        }
-    }
-    times.add(Stage::Compute, micros(start.elapsed()));
-    let center = outcome.pose.center_in_a();
-    let result = FrameResult {
-        seq: frame.seq,
-        exposure_time_us: paired.exposure_time_us,
-        exposure_boot_us: paired.exposure_boot_us,
-        frame_features: features.len(),
-        projected_points: outcome.projection.points.len(),
-        first_pass_matches: outcome.first_pass_matches,
-        matches: outcome.matches.matches.len(),
-        pose_source: if outcome.second_pass {
-            PoseSource::Refined
-        } else {
-            PoseSource::Mavlink
-        },
-        altitude_source: paired.altitude_source,
-        refine_inliers: outcome.refinement.as_ref().map(|r| r.inliers.len()),
-        refine_rmse_px: outcome
-            .refinement
-            .as_ref()
-            .map(|r| r.reprojection_rmse_px)
-            .filter(|v| v.is_finite()),
-        camera_center_enu_m: [center.x, center.y, center.z],
-        regions,
-        times,
-        annotated,
-    };
-    if !hold {
-        return Ok(Computed::Done(result));
-    }
-    let view = View::new(&det.camera, outcome.pose, &features, &outcome.matches)
-        .map_err(|e| FrameDrop::new(DropReason::Detect, e.to_string()))?;
-    Ok(Computed::Held(Box::new(HeldFrame {
-        result,
-        view,
-        projection: outcome.projection.points,
-        rgb: keep_rgb,
-    })))
+/// A compute worker's output for the job it took `number`-th from the mailbox.
+#[derive(Debug)]
+struct ComputeOut {
+    number: u64,
+    seq: u32,
+    span: tracing::Span,
+    /// `None`: the job panicked (its number is skipped by the ordered stage).
+    outcome: Option<Result<Computed, FrameDrop>>,
 }
 
-/// What a compute job produced: a finished frame, or one that waits for its successor.
-#[derive(Debug)]
-enum Computed {
-    Done(FrameResult),
-    Held(Box<HeldFrame>),
-}
+/// What reaches the sink stage for one frame.
+type SinkItem = (tracing::Span, Result<FrameWithImage, FrameDrop>);
 
 /// Runs the stages from `frames` to `sink` until the frame channel closes and every frame is
-/// accounted for. Frames must already be counted as `frame_in` by the source.
+/// accounted for: pair -> mailbox -> compute workers (in parallel) -> multi-view, classify,
+/// annotate (one ordered stage) -> sinks. Frames must already be counted as `frame_in` by
+/// the source.
 pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
-    mut frames: mpsc::Receiver<Incoming>,
+    frames: mpsc::Receiver<Incoming>,
     telemetry: Arc<Telemetry>,
     parts: PipelineParts<D>,
-    mut sink: Box<dyn DetectionSink>,
+    sink: Box<dyn DetectionSink>,
     stats: Arc<RunStats>,
 ) -> Result<(), PipelineError> {
     let p = &parts.cfg.pipeline;
-    let workers = p.compute_workers;
-    let pool = Arc::new(ComputePool::new(workers, "mapdelta-compute")?);
-    let mut extractors = Vec::with_capacity(workers);
-    for _ in 0..workers {
-        extractors.push(
-            Extractor::new(parts.cfg.sift.options())
-                .map_err(|e| PipelineError::Sift(e.to_string()))?,
-        );
-    }
-    let mailbox: Arc<Mailbox<Job>> = Arc::new(Mailbox::new(p.compute_queue, p.overload));
-    let (result_tx, mut result_rx) =
-        mpsc::channel::<(tracing::Span, Result<FrameResult, FrameDrop>)>(p.result_queue);
-
-    // Pair stage.
-    let pair_task = {
-        let mailbox = mailbox.clone();
-        let stats = stats.clone();
-        let rig = parts.rig.clone();
-        let max_wait = Duration::from_millis(p.max_pair_wait_ms);
-        tokio::spawn(async move {
-            while let Some(inc) = frames.recv().await {
-                let Incoming { frame, span } = inc;
-                let start = Instant::now();
-                let paired = telemetry
-                    .pair(&frame, &rig, max_wait)
-                    .instrument(span.clone())
-                    .await;
-                let mut times = StageTimes::default();
-                times.add(Stage::Pair, micros(start.elapsed()));
-                match paired {
-                    Err(reject) => {
-                        stats.counters.dropped(DropReason::from(&reject));
-                        span.in_scope(|| tracing::debug!(reason = reject.reason(), %reject, "frame dropped: no pose"));
-                    }
-                    Ok(paired) => {
-                        stats.counters.paired();
-                        let job = Job {
-                            frame,
-                            paired,
-                            span,
-                            times,
-                            enqueued: Instant::now(),
-                        };
-                        match mailbox.put(job).await {
-                            PutOutcome::Stored => {}
-                            PutOutcome::Displaced(old) => {
-                                stats.counters.dropped(DropReason::Overload);
-                                old.span.in_scope(|| {
-                                    tracing::debug!(
-                                        "frame dropped: overload (a newer frame replaced it)"
-                                    )
-                                });
-                            }
-                            PutOutcome::Closed(j) => {
-                                stats.counters.dropped(DropReason::Shutdown);
-                                drop(j);
-                            }
-                        }
-                    }
-                }
-            }
-            mailbox.close();
-        })
+    let pool = Arc::new(ComputePool::new(p.compute_workers, "mapdelta-compute")?);
+    let workers = new_workers(&parts)?;
+    let labeller = match &parts.labeller {
+        Some(setup) => Some(setup.labeller()?),
+        None => None,
     };
+    let annotate = parts.annotate_dir.is_some();
+    let finisher = Finisher::new(parts.detector.clone(), labeller, annotate);
+    let images = parts
+        .annotate_dir
+        .clone()
+        .map(|dir| Box::new(PngDirSink::new(dir)) as Box<dyn ImageSink>);
+    let mailbox: Arc<Mailbox<Job>> = Arc::new(Mailbox::new(p.compute_queue, p.overload));
+    let (computed_tx, computed_rx) = mpsc::channel::<ComputeOut>(p.result_queue);
+    let (result_tx, result_rx) = mpsc::channel::<SinkItem>(p.result_queue);
 
-    // Compute workers.
-    let mut labellers = Vec::with_capacity(workers);
-    for _ in 0..workers {
-        labellers.push(match &parts.labeller {
-            Some(setup) => Some(
-                setup
-                    .labeller()
-                    .map_err(|e| PipelineError::Classify(e.to_string()))?,
-            ),
-            None => None,
-        });
+    let max_wait = Duration::from_millis(p.max_pair_wait_ms);
+    let pair = pair_stage(frames, telemetry, parts.rig.clone(), max_wait, mailbox.clone(), stats.clone());
+    let pair_task = tokio::spawn(pair);
+    let worker_tasks: Vec<_> = workers
+        .into_iter()
+        .map(|w| {
+            let stage = compute_stage(w, mailbox.clone(), pool.clone(), computed_tx.clone());
+            tokio::spawn(stage)
+        })
+        .collect();
+    drop(computed_tx);
+    let finish_task = tokio::spawn(finish_stage(finisher, computed_rx, pool, result_tx));
+    let sunk = sink_stage(result_rx, sink, images, &stats).await;
+
+    pair_task.await?;
+    for w in worker_tasks {
+        w.await??;
     }
-    let mut worker_tasks = Vec::new();
-    for (mut extractor, mut labeller) in extractors.into_iter().zip(labellers) {
-        let mailbox = mailbox.clone();
-        let pool = pool.clone();
-        let det = parts.detector.clone();
-        let tx = result_tx.clone();
-        let annotate = parts.annotate_dir.clone();
-        let require_size = p.require_camera_size;
-        worker_tasks.push(tokio::spawn(async move {
-            let mut window = ParallaxWindow::default();
-            while let Some(mut job) = mailbox.take().await {
-                job.times.add(Stage::Queue, micros(job.enqueued.elapsed()));
-                let span = job.span.clone();
-                let seq = job.frame.seq;
-                let det = det.clone();
-                let annotate = annotate.clone();
-                let job_span = span.clone();
-                let out = pool
-                    .run(move || {
-                        let r = job_span.in_scope(|| {
-                            match compute_job(
-                                &det,
-                                &mut extractor,
-                                job,
-                                labeller.as_mut(),
-                                annotate.as_deref(),
-                                require_size,
-                            ) {
-                                Err(d) => Some(Err(d)),
-                                Ok(Computed::Done(res)) => Some(Ok(res)),
-                                Ok(Computed::Held(held)) => window
-                                    .push(&det, *held, labeller.as_mut(), annotate.as_deref())
-                                    .map(Ok),
-                            }
-                        });
-                        (extractor, window, labeller, r)
-                    })
-                    .await;
-                let Some((ex, w, l, r)) = out else {
-                    return Err(PipelineError::Panicked { seq });
+    finish_task.await??;
+    sunk
+}
+
+/// One [`Worker`] per `compute_workers`.
+fn new_workers<D: AsRef<[u8]>>(parts: &PipelineParts<D>) -> Result<Vec<Worker<D>>, PipelineError> {
+    let keep_rgb = parts.labeller.is_some() || parts.annotate_dir.is_some();
+    (0..parts.cfg.pipeline.compute_workers)
+        .map(|_| {
+            Worker::new(
+                parts.detector.clone(),
+                parts.cfg.sift.options(),
+                parts.cfg.pipeline.require_camera_size,
+                keep_rgb,
+            )
+            .map_err(PipelineError::Sift)
+        })
+        .collect()
+}
+
+/// The pair stage: pairs each frame with its pose (or drops it with the reason) and hands it
+/// to the mailbox under the overload policy; closes the mailbox at the end of the stream.
+async fn pair_stage(
+    mut frames: mpsc::Receiver<Incoming>,
+    telemetry: Arc<Telemetry>,
+    rig: Arc<RigConfig>,
+    max_wait: Duration,
+    mailbox: Arc<Mailbox<Job>>,
+    stats: Arc<RunStats>,
+) {
+    while let Some(Incoming { frame, span }) = frames.recv().await {
+        let start = Instant::now();
+        let paired = telemetry
+            .pair(frame.seq, frame.time, &rig, max_wait)
+            .instrument(span.clone())
+            .await;
+        let mut times = StageTimes::default();
+        times.add(Stage::Pair, micros(start.elapsed()));
+        match paired {
+            Err(reject) => {
+                stats.counters.dropped(DropReason::from(&reject));
+                span.in_scope(|| tracing::debug!(reason = reject.reason(), %reject, "frame dropped: no pose"));
+            }
+            Ok(paired) => {
+                stats.counters.paired();
+                let job = Job {
+                    frame,
+                    paired,
+                    span,
+                    times,
+                    enqueued: Instant::now(),
                 };
-                extractor = ex;
-                window = w;
-                labeller = l;
-                if let Some(r) = r {
-                    // A held frame leaves with the next frame's job: give it its own span.
-                    let span = match &r {
-                        Ok(res) if res.seq != seq => tracing::info_span!("frame", seq = res.seq),
-                        _ => span,
-                    };
-                    if tx.send((span, r)).await.is_err() {
-                        return Ok(());
-                    }
-                }
+                enqueue(&mailbox, job, &stats).await;
             }
-            // End of stream: the last held frame, against its previous frame only.
-            let out = pool
-                .run(move || window.flush(&det, labeller.as_mut(), annotate.as_deref()))
-                .await;
-            if let Some(Some(res)) = out {
-                let span = tracing::info_span!("frame", seq = res.seq);
-                let _ = tx.send((span, Ok(res))).await;
-            }
-            Ok(())
-        }));
+        }
     }
-    drop(result_tx);
+    mailbox.close();
+}
 
-    // Sink stage (this task).
+/// Puts a paired frame into the mailbox, counting what the policy displaced.
+async fn enqueue(mailbox: &Mailbox<Job>, job: Job, stats: &RunStats) {
+    match mailbox.put(job).await {
+        PutOutcome::Stored => {}
+        PutOutcome::Displaced(old) => {
+            stats.counters.dropped(DropReason::Overload);
+            old.span
+                .in_scope(|| tracing::debug!("frame dropped: overload (a newer frame replaced it)"));
+        }
+        PutOutcome::Closed(j) => {
+            stats.counters.dropped(DropReason::Shutdown);
+            drop(j);
+        }
+    }
+}
+
+/// A compute worker's task: takes jobs from the mailbox and runs them on the pool with the
+/// worker's state moved in; ends when the mailbox is closed and empty. A panicking job stops
+/// this worker and closes the mailbox (so the pair stage does not wait for room forever).
+async fn compute_stage<D: AsRef<[u8]> + Send + Sync + 'static>(
+    mut worker: Worker<D>,
+    mailbox: Arc<Mailbox<Job>>,
+    pool: Arc<ComputePool>,
+    tx: mpsc::Sender<ComputeOut>,
+) -> Result<(), PipelineError> {
+    while let Some((number, job)) = mailbox.take_numbered().await {
+        let Job {
+            frame,
+            paired,
+            span,
+            mut times,
+            enqueued,
+        } = job;
+        times.add(Stage::Queue, micros(enqueued.elapsed()));
+        let seq = frame.seq;
+        let job_span = span.clone();
+        let ran = pool
+            .run_with(worker, move |w| {
+                job_span.in_scope(|| w.compute(frame, &paired, times))
+            })
+            .await;
+        let out = |outcome| ComputeOut {
+            number,
+            seq,
+            span,
+            outcome,
+        };
+        let Some((w, r)) = ran else {
+            let _ = tx.send(out(None)).await;
+            mailbox.close();
+            return Err(PipelineError::Panicked { seq });
+        };
+        worker = w;
+        if tx.send(out(Some(r))).await.is_err() {
+            return Ok(());
+        }
+    }
+    Ok(())
+}
+
+/// The ordered stage: puts the workers' outputs back in take order, then multi-view test,
+/// classify and annotate ([`Finisher`], on the pool); drops pass through to the sink.
+async fn finish_stage<D: AsRef<[u8]> + Send + Sync + 'static>(
+    finisher: Finisher<D>,
+    mut rx: mpsc::Receiver<ComputeOut>,
+    pool: Arc<ComputePool>,
+    tx: mpsc::Sender<SinkItem>,
+) -> Result<(), PipelineError> {
+    let mut order = Reorder::default();
+    let mut finisher = Some(finisher);
+    while let Some(out) = rx.recv().await {
+        order.insert(out.number, out);
+        while let Some(out) = order.pop_next() {
+            finisher = finish_one(finisher, out, &pool, &tx).await?;
+        }
+    }
+    // The workers are done; numbers never sent (a worker gone) are skipped.
+    while let Some(out) = order.pop_remaining() {
+        finisher = finish_one(finisher, out, &pool, &tx).await?;
+    }
+    // End of stream: the last held frame, against its previous frame only.
+    let Some(finisher) = finisher else {
+        return Ok(());
+    };
+    if let Some((_, Some(last))) = pool.run_with(finisher, Finisher::flush).await {
+        let span = tracing::info_span!("frame", seq = last.result.seq);
+        let _ = tx.send((span, Ok(last))).await;
+    }
+    Ok(())
+}
+
+/// One computed frame through the finisher; `None` once the sink is gone (the rest is
+/// discarded).
+async fn finish_one<D: AsRef<[u8]> + Send + Sync + 'static>(
+    finisher: Option<Finisher<D>>,
+    out: ComputeOut,
+    pool: &ComputePool,
+    tx: &mpsc::Sender<SinkItem>,
+) -> Result<Option<Finisher<D>>, PipelineError> {
+    let Some(finisher) = finisher else {
+        return Ok(None);
+    };
+    let ComputeOut {
+        seq, span, outcome, ..
+    } = out;
+    let computed = match outcome {
+        None => return Ok(Some(finisher)),
+        Some(Err(dropped)) => {
+            let sent = tx.send((span, Err(dropped))).await;
+            return Ok(sent.is_ok().then_some(finisher));
+        }
+        Some(Ok(c)) => c,
+    };
+    let job_span = span.clone();
+    let (finisher, complete) = pool
+        .run_with(finisher, move |f| job_span.in_scope(|| f.push(computed)))
+        .await
+        .ok_or(PipelineError::Panicked { seq })?;
+    let Some(frame) = complete else {
+        return Ok(Some(finisher));
+    };
+    // A held frame leaves with the next frame: give it its own span.
+    let span = if frame.result.seq == seq {
+        span
+    } else {
+        tracing::info_span!("frame", seq = frame.result.seq)
+    };
+    let sent = tx.send((span, Ok(frame))).await;
+    Ok(sent.is_ok().then_some(finisher))
+}
+
+/// The sink stage (the pipeline's own task): writes the annotated image, then the frame's
+/// records; counts processed frames and drops and records stage times.
+async fn sink_stage(
+    mut rx: mpsc::Receiver<SinkItem>,
+    mut sink: Box<dyn DetectionSink>,
+    mut images: Option<Box<dyn ImageSink>>,
+    stats: &RunStats,
+) -> Result<(), PipelineError> {
     let mut sink_result = Ok(());
-    while let Some((span, r)) = result_rx.recv().await {
+    while let Some((span, r)) = rx.recv().await {
         match r {
-            Ok(res) => {
+            Ok(frame) => {
+                let res = write_image(&mut images, frame).await;
                 if sink_result.is_ok() {
                     sink_result = sink.frame(&res);
                 }
@@ -554,15 +555,40 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
         }
     }
     let finish = sink.finish();
-    pair_task
-        .await
-        .map_err(|e| PipelineError::Join(e.to_string()))?;
-    for w in worker_tasks {
-        w.await.map_err(|e| PipelineError::Join(e.to_string()))??;
-    }
     sink_result?;
     finish?;
     Ok(())
+}
+
+/// Hands the frame's annotated image (if any) to the image sink, off the reactor; a failed
+/// write is logged and the frame kept.
+async fn write_image(images: &mut Option<Box<dyn ImageSink>>, frame: FrameWithImage) -> FrameResult {
+    let FrameWithImage { mut result, rgb } = frame;
+    let Some(rgb) = rgb else {
+        return result;
+    };
+    let Some(mut sink) = images.take() else {
+        return result;
+    };
+    let seq = result.seq;
+    let start = std::time::Instant::now();
+    let written = tokio::task::spawn_blocking(move || {
+        let r = sink.image(seq, &rgb);
+        (sink, r)
+    })
+    .await;
+    result.times.add(Stage::Annotate, micros(start.elapsed()));
+    match written {
+        Ok((sink, r)) => {
+            *images = Some(sink);
+            match r {
+                Ok(path) => result.annotated = Some(path),
+                Err(e) => tracing::warn!(error = %e, "annotated image not written"),
+            }
+        }
+        Err(e) => tracing::warn!(error = %e, "the image sink failed; no more annotated images"),
+    }
+    result
 }
 
 /// Replay speed.
@@ -574,17 +600,25 @@ pub enum Speed {
     Factor(f64),
 }
 
+/// A replay speed that is neither `max` nor a positive factor.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("speed must be `max` or a positive factor like 1.0, got {given:?}")]
+pub struct SpeedError {
+    /// What was given.
+    pub given: String,
+}
+
 impl std::str::FromStr for Speed {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
+    type Err = SpeedError;
+    fn from_str(s: &str) -> Result<Self, SpeedError> {
         if s == "max" {
             return Ok(Speed::Max);
         }
         match s.parse::<f64>() {
             Ok(f) if f.is_finite() && f > 0.0 => Ok(Speed::Factor(f)),
-            _ => Err(format!(
-                "speed must be `max` or a positive factor like 1.0, got {s:?}"
-            )),
+            _ => Err(SpeedError {
+                given: s.to_string(),
+            }),
         }
     }
 }
@@ -646,6 +680,22 @@ impl std::fmt::Display for RunSummary {
     }
 }
 
+/// When a recorded event is due: the recording's time base mapped onto the run's clock.
+#[derive(Debug, Clone, Copy)]
+struct Pacing {
+    start: Instant,
+    /// The earliest tlog stamp or frame time, UNIX µs.
+    t0_us: u64,
+}
+
+impl Pacing {
+    /// When an event recorded at `t_us` is due at `factor` times the recorded speed.
+    fn at(&self, t_us: u64, factor: f64) -> Instant {
+        let rel_s = t_us.saturating_sub(self.t0_us) as f64 / 1e6 / factor;
+        self.start + Duration::from_secs_f64(rel_s)
+    }
+}
+
 /// Replays a recorded flight through the pipeline. With [`Speed::Max`] the overload policy is
 /// forced to [`OverloadPolicy::Block`] so that every frame is processed.
 pub async fn replay_flight<D: AsRef<[u8]> + Send + Sync + 'static>(
@@ -678,69 +728,17 @@ pub async fn replay_flight<D: AsRef<[u8]> + Send + Sync + 'static>(
         }))
         .min()
         .unwrap_or(0);
-    let start = Instant::now();
-    let at = move |t_us: u64, factor: f64| -> Instant {
-        let rel_s = t_us.saturating_sub(t0_us) as f64 / 1e6 / factor;
-        start + Duration::from_secs_f64(rel_s)
+    let pacing = Pacing {
+        start: Instant::now(),
+        t0_us,
     };
-
-    let ingest_task = {
-        let telemetry = telemetry.clone();
-        let stats = stats.clone();
-        tokio::spawn(
-            async move {
-                for (i, m) in messages.iter().enumerate() {
-                    match speed {
-                        Speed::Factor(k) => tokio::time::sleep_until(at(m.recv_unix_us, k)).await,
-                        Speed::Max => {
-                            if i % 256 == 255 {
-                                tokio::task::yield_now().await;
-                            }
-                        }
-                    }
-                    telemetry.ingest(m);
-                    stats.counters.telemetry_message();
-                }
-                telemetry.finish();
-            }
-            .instrument(tracing::info_span!("mavlink_ingest")),
-        )
-    };
-
+    let ingest = replay_telemetry(messages, telemetry.clone(), stats.clone(), speed, pacing);
+    let ingest_task = tokio::spawn(ingest.instrument(tracing::info_span!("mavlink_ingest")));
     let (frame_tx, frame_rx) = mpsc::channel::<Incoming>(parts.cfg.pipeline.frame_queue);
-    let source_task = {
-        let stats = stats.clone();
-        tokio::spawn(async move {
-            for f in frames {
-                if let (Speed::Factor(k), FrameTime::Stamped(t)) = (speed, f.time) {
-                    tokio::time::sleep_until(at(t, k)).await;
-                }
-                stats.counters.frame_in();
-                let inc = Incoming::new(f);
-                match speed {
-                    Speed::Max => {
-                        if frame_tx.send(inc).await.is_err() {
-                            break;
-                        }
-                    }
-                    Speed::Factor(_) => match frame_tx.try_send(inc) {
-                        Ok(()) => {}
-                        Err(mpsc::error::TrySendError::Full(inc)) => {
-                            stats.counters.dropped(DropReason::SourceQueueFull);
-                            inc.span
-                                .in_scope(|| tracing::debug!("frame dropped: source queue full"));
-                        }
-                        Err(mpsc::error::TrySendError::Closed(_)) => break,
-                    },
-                }
-            }
-        })
-    };
+    let source_task = tokio::spawn(replay_frames(frames, frame_tx, stats.clone(), speed, pacing));
 
     let run = run_pipeline(frame_rx, telemetry.clone(), parts, sink, stats.clone()).await;
-    source_task
-        .await
-        .map_err(|e| PipelineError::Join(e.to_string()))?;
+    source_task.await?;
     ingest_task.abort();
     let _ = ingest_task.await;
     run?;
@@ -753,9 +751,69 @@ pub async fn replay_flight<D: AsRef<[u8]> + Send + Sync + 'static>(
     })
 }
 
+/// The replay's MAVLink ingest: feeds the recorded messages at their recorded time (as fast
+/// as possible at [`Speed::Max`], yielding now and then), then marks the stream finished.
+async fn replay_telemetry(
+    messages: Vec<StampedMessage>,
+    telemetry: Arc<Telemetry>,
+    stats: Arc<RunStats>,
+    speed: Speed,
+    pacing: Pacing,
+) {
+    for (i, m) in messages.iter().enumerate() {
+        match speed {
+            Speed::Factor(k) => tokio::time::sleep_until(pacing.at(m.recv_unix_us, k)).await,
+            Speed::Max => {
+                if i % 256 == 255 {
+                    tokio::task::yield_now().await;
+                }
+            }
+        }
+        telemetry.ingest(m);
+        stats.counters.telemetry_message();
+    }
+    telemetry.finish();
+}
+
+/// The replay's frame source: each frame at its recorded time, its file read here; at
+/// [`Speed::Max`] it waits for room in the queue, else a full queue drops the frame
+/// (`source_queue_full`).
+async fn replay_frames(
+    frames: Vec<SourceFrame>,
+    tx: mpsc::Sender<Incoming>,
+    stats: Arc<RunStats>,
+    speed: Speed,
+    pacing: Pacing,
+) {
+    for f in frames {
+        if let (Speed::Factor(k), FrameTime::Stamped(t)) = (speed, f.time) {
+            tokio::time::sleep_until(pacing.at(t, k)).await;
+        }
+        stats.counters.frame_in();
+        let inc = Incoming::new(f.load().await);
+        match speed {
+            Speed::Max => {
+                if tx.send(inc).await.is_err() {
+                    break;
+                }
+            }
+            Speed::Factor(_) => match tx.try_send(inc) {
+                Ok(()) => {}
+                Err(mpsc::error::TrySendError::Full(inc)) => {
+                    stats.counters.dropped(DropReason::SourceQueueFull);
+                    inc.span
+                        .in_scope(|| tracing::debug!("frame dropped: source queue full"));
+                }
+                Err(mpsc::error::TrySendError::Closed(_)) => break,
+            },
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::source::FrameData;
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 1)]
     async fn compute_pool_runs_on_named_threads_without_blocking_the_reactor() {
@@ -824,7 +882,7 @@ mod tests {
         }
         let (tel2, rig2, frame2) = (tel.clone(), rig.clone(), frame.clone());
         let waiting =
-            tokio::spawn(async move { tel2.pair(&frame2, &rig2, Duration::from_secs(2)).await });
+            tokio::spawn(async move { tel2.pair(frame2.seq, frame2.time, &rig2, Duration::from_secs(2)).await });
         tokio::time::sleep(Duration::from_millis(100)).await;
         assert!(
             !waiting.is_finished(),
@@ -860,7 +918,7 @@ mod tests {
         };
         let p2 = tokio::time::timeout(
             Duration::from_secs(5),
-            tel.pair(&by_trigger, &rig, Duration::from_secs(1)),
+            tel.pair(by_trigger.seq, by_trigger.time, &rig, Duration::from_secs(1)),
         )
         .await
         .expect("no timeout")
@@ -876,7 +934,7 @@ mod tests {
         let start = Instant::now();
         let r = tokio::time::timeout(
             Duration::from_secs(5),
-            tel.pair(&late, &rig, Duration::from_millis(300)),
+            tel.pair(late.seq, late.time, &rig, Duration::from_millis(300)),
         )
         .await
         .expect("no timeout");
@@ -886,7 +944,7 @@ mod tests {
         // After the stream ends, pairing does not wait.
         tel.finish();
         let start = Instant::now();
-        let r = tel.pair(&late, &rig, Duration::from_secs(3)).await;
+        let r = tel.pair(late.seq, late.time, &rig, Duration::from_secs(3)).await;
         assert!(r.is_err());
         assert_eq!(start.elapsed(), Duration::ZERO);
         // Unknown trigger.
@@ -895,7 +953,7 @@ mod tests {
             time: FrameTime::Trigger,
             data: FrameData::Encoded(Vec::new()),
         };
-        let r = tel.pair(&unknown, &rig, Duration::from_secs(1)).await;
+        let r = tel.pair(unknown.seq, unknown.time, &rig, Duration::from_secs(1)).await;
         assert_eq!(
             r.map(|p| p.seq).map_err(|e| DropReason::from(&e)),
             Err(DropReason::TriggerNotSeen)

@@ -1,10 +1,12 @@
 //! Results of a frame and where they go: the [`DetectionSink`] trait, a JSONL file sink and
-//! an in-memory sink. (The daemon adds a zenoh sink behind the same trait.)
+//! an in-memory sink (the daemon adds a zenoh sink behind the same trait); the
+//! [`ImageSink`] trait for annotated images and its PNG directory sink.
 
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use image::RgbImage;
 use mapdelta_mav::buffer::AltitudeSource;
 use serde::{Deserialize, Serialize};
 
@@ -206,6 +208,14 @@ pub enum SinkError {
     /// Encoding failed.
     #[error("encoding a detection record: {0}")]
     Encode(#[from] serde_json::Error),
+    /// An image could not be encoded or written.
+    #[error("{}: {source}", path.display())]
+    Image {
+        /// Destination.
+        path: PathBuf,
+        /// Cause.
+        source: image::ImageError,
+    },
 }
 
 /// Where processed frames go. Called from the sink stage only (one caller at a time).
@@ -265,6 +275,36 @@ impl DetectionSink for JsonlSink {
     }
 }
 
+/// Where annotated images go (frames with their change regions drawn). Called from the sink
+/// stage only, off the async reactor.
+pub trait ImageSink: Send {
+    /// Writes frame `seq`'s annotated image; returns where it went.
+    fn image(&mut self, seq: u32, image: &RgbImage) -> Result<PathBuf, SinkError>;
+}
+
+/// Writes each annotated image as `{seq:04}.png` into a directory (which must exist).
+#[derive(Debug, Clone)]
+pub struct PngDirSink {
+    dir: PathBuf,
+}
+
+impl PngDirSink {
+    /// Writes into `dir`.
+    pub fn new(dir: PathBuf) -> Self {
+        Self { dir }
+    }
+}
+
+impl ImageSink for PngDirSink {
+    fn image(&mut self, seq: u32, image: &RgbImage) -> Result<PathBuf, SinkError> {
+        let path = self.dir.join(format!("{seq:04}.png"));
+        match image.save(&path) {
+            Ok(()) => Ok(path),
+            Err(source) => Err(SinkError::Image { path, source }),
+        }
+    }
+}
+
 /// Keeps every frame result in memory (tests, evaluation).
 #[derive(Debug, Default, Clone)]
 pub struct MemorySink {
@@ -284,14 +324,44 @@ impl DetectionSink for MemorySink {
     }
 }
 
+/// Why a detections file could not be read back.
+#[derive(Debug, thiserror::Error)]
+pub enum ReadDetectionsError {
+    /// The file could not be read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Cause.
+        source: std::io::Error,
+    },
+    /// A line is not a [`DetectionRecord`] (the cause names the column).
+    #[error("{}:{line}: {source}", path.display())]
+    Parse {
+        /// The file.
+        path: PathBuf,
+        /// 1-based line.
+        line: usize,
+        /// Cause.
+        source: serde_json::Error,
+    },
+}
+
 /// Reads a detections file back (blank lines skipped); errors name the line.
-pub fn read_detections(path: &Path) -> Result<Vec<DetectionRecord>, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: {e}", path.display()))?;
+pub fn read_detections(path: &Path) -> Result<Vec<DetectionRecord>, ReadDetectionsError> {
+    let text = std::fs::read_to_string(path).map_err(|source| ReadDetectionsError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
     text.lines()
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| format!("{}:{}: {e}", path.display(), i + 1))
+            serde_json::from_str(l).map_err(|source| ReadDetectionsError::Parse {
+                path: path.to_path_buf(),
+                line: i + 1,
+                source,
+            })
         })
         .collect()
 }
@@ -354,6 +424,20 @@ mod tests {
         assert_eq!(back, result().records());
         std::fs::write(&p, "{\"frame\": 1}\n").expect("write");
         let err = read_detections(&p).expect_err("missing fields");
-        assert!(err.contains("d.jsonl:1"), "{err}");
+        assert!(err.to_string().contains("d.jsonl:1"), "{err}");
+    }
+
+    #[test]
+    fn png_sink_writes_numbered_files_and_names_a_failed_path() {
+        let t = tempfile::tempdir().expect("tempdir");
+        let img = RgbImage::from_fn(6, 4, |x, y| image::Rgb([x as u8 * 40, y as u8 * 60, 9]));
+        let mut s = PngDirSink::new(t.path().to_path_buf());
+        let path = s.image(12, &img).expect("written");
+        assert_eq!(path, t.path().join("0012.png"));
+        let back = image::open(&path).expect("png").to_rgb8();
+        assert_eq!(back, img);
+        let mut missing = PngDirSink::new(t.path().join("nope"));
+        let err = missing.image(3, &img).expect_err("no directory");
+        assert!(err.to_string().contains("0003.png"), "{err}");
     }
 }

@@ -1,9 +1,10 @@
 //! Frame sources: a recorded flight directory and a watched directory a camera writes into.
 //! (V4L2 capture is not implemented yet.)
 //!
-//! A source yields [`SourceFrame`]s: a sequence number, how to find its exposure time, and
-//! where the encoded image is. Reading and decoding happen later, on the compute pool, so a
-//! frame dropped by the overload policy costs no I/O.
+//! A source lists [`SourceFrame`]s (a sequence number, how to find its exposure time, and
+//! where the encoded image is) and hands on [`FrameBytes`]: the source stage reads the image
+//! file ([`SourceFrame::load`]), so no later stage does I/O. Decoding is compute and happens
+//! on the compute pool.
 
 use std::collections::{BTreeMap, HashSet};
 use std::path::{Path, PathBuf};
@@ -105,6 +106,47 @@ pub struct SourceFrame {
     pub time: FrameTime,
     /// The image.
     pub data: FrameData,
+}
+
+impl SourceFrame {
+    /// The source stage's read: the frame with its encoded image in memory (a file is read
+    /// here, on tokio's blocking pool). A file that cannot be read is kept as the frame's
+    /// [`FrameReadError`], to be counted as a `read` drop when the frame reaches compute.
+    pub async fn load(self) -> FrameBytes {
+        let encoded = match self.data {
+            FrameData::File(path) => tokio::fs::read(&path)
+                .await
+                .map_err(|source| FrameReadError { path, source }),
+            FrameData::Encoded(bytes) => Ok(bytes),
+        };
+        FrameBytes {
+            seq: self.seq,
+            time: self.time,
+            encoded,
+        }
+    }
+}
+
+/// An image file a source could not read.
+#[derive(Debug, thiserror::Error)]
+#[error("{}: {source}", path.display())]
+pub struct FrameReadError {
+    /// The file.
+    pub path: PathBuf,
+    /// Cause.
+    pub source: std::io::Error,
+}
+
+/// A frame as the source stage hands it to the pipeline: the encoded image's bytes are in
+/// memory.
+#[derive(Debug)]
+pub struct FrameBytes {
+    /// Image sequence number (= CAMERA_TRIGGER seq).
+    pub seq: u32,
+    /// Exposure time or how to find it.
+    pub time: FrameTime,
+    /// The encoded image (JPEG or PNG), or why its file could not be read.
+    pub encoded: Result<Vec<u8>, FrameReadError>,
 }
 
 /// A recorded flight: `frames.csv` (`seq,time_usec,filename`), `frames/`, `flight.tlog`.
@@ -314,14 +356,14 @@ impl DirWatcher {
     }
 }
 
-/// Polls `watcher` every `interval` and sends new frames into `tx` (without waiting when the
-/// queue is full: such frames are returned through `on_full`, to be counted). Ends when the
-/// receiver is gone; returns the first listing error.
+/// Polls `watcher` every `interval`, reads each new image file and sends the frame into `tx`
+/// (without waiting when the queue is full: such frames are returned through `on_full`, to
+/// be counted). Ends when the receiver is gone; returns the first listing error.
 pub async fn watch_directory(
     mut watcher: DirWatcher,
     interval: Duration,
-    tx: mpsc::Sender<SourceFrame>,
-    mut on_full: impl FnMut(SourceFrame) + Send,
+    tx: mpsc::Sender<FrameBytes>,
+    mut on_full: impl FnMut(FrameBytes) + Send,
 ) -> Result<(), SourceError> {
     let mut ticker = tokio::time::interval(interval);
     ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
@@ -331,7 +373,7 @@ pub async fn watch_directory(
             return Ok(());
         }
         for frame in watcher.poll()? {
-            match tx.try_send(frame) {
+            match tx.try_send(frame.load().await) {
                 Ok(()) => {}
                 Err(mpsc::error::TrySendError::Full(f)) => on_full(f),
                 Err(mpsc::error::TrySendError::Closed(_)) => return Ok(()),
@@ -374,6 +416,31 @@ mod tests {
         assert_eq!(frames[3].data, FrameData::File(dir.join("frames/0003.jpg")));
         let (msgs, stats) = f.read_telemetry(TlogReaderConfig::default()).expect("tlog");
         assert_eq!(msgs.len(), 2626, "{stats:?}");
+    }
+
+    #[tokio::test]
+    async fn the_source_reads_the_bytes_and_keeps_a_read_failure() {
+        let t = tempfile::tempdir().expect("tempdir");
+        let path = t.path().join("0007.jpg");
+        std::fs::write(&path, b"jpeg bytes").expect("write");
+        let frame = |data| SourceFrame {
+            seq: 7,
+            time: FrameTime::Stamped(42),
+            data,
+        };
+        let read = frame(FrameData::File(path.clone())).load().await;
+        assert_eq!((read.seq, read.time), (7, FrameTime::Stamped(42)));
+        assert_eq!(read.encoded.expect("read"), b"jpeg bytes");
+        let inline = frame(FrameData::Encoded(vec![1, 2, 3])).load().await;
+        assert_eq!(inline.encoded.expect("in memory"), vec![1, 2, 3]);
+        let missing = t.path().join("0008.jpg");
+        let err = frame(FrameData::File(missing.clone()))
+            .load()
+            .await
+            .encoded
+            .expect_err("no such file");
+        assert_eq!(err.path, missing);
+        assert!(err.to_string().starts_with(&format!("{}: ", missing.display())), "{err}");
     }
 
     fn write(dir: &Path, name: &str, text: &str) {
@@ -482,6 +549,8 @@ mod tests {
             .expect("within 5 s")
             .expect("a frame");
         assert_eq!(f.seq, 5);
+        assert_eq!(f.time, FrameTime::Trigger);
+        assert_eq!(f.encoded.expect("read by the source"), b"png?");
         drop(rx);
         let r = tokio::time::timeout(Duration::from_secs(5), task)
             .await

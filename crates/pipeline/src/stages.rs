@@ -1,6 +1,7 @@
 //! The per-frame compute stages as plain functions (no channels, no async), so each can be
 //! tested on small inputs: decode -> extract features -> detect (project + match, refine, a
-//! second pass, change regions: `mapdelta_detect::FrameDetector`) -> annotate.
+//! second pass, change regions: `mapdelta_detect::FrameDetector`) -> annotate (draw boxes).
+//! None of them does I/O: the source reads the image's bytes, the sinks write.
 
 use image::RgbImage;
 use mapdelta_detect::{
@@ -13,6 +14,7 @@ use mapdelta_sift::{Extractor, GreyImage};
 
 use crate::config::PipelineConfig;
 use crate::counters::{DropReason, Stage, StageTimes};
+use crate::sink::FrameResult;
 
 /// Why a frame could not be processed, with the reason it is counted under.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -95,6 +97,16 @@ pub fn features_from_sift(f: mapdelta_sift::Features) -> FrameFeatures {
     }
 }
 
+/// A frame's result with its image: the decoded pixels while a later stage (classify crops,
+/// annotation) still needs them, then the annotated image for the image sink.
+#[derive(Debug)]
+pub struct FrameWithImage {
+    /// The frame's result so far.
+    pub result: FrameResult,
+    /// The image, when classifying or annotating (`None` otherwise).
+    pub rgb: Option<RgbImage>,
+}
+
 /// The map and the detection parameters, shared read-only by all compute workers.
 #[derive(Debug)]
 pub struct Detector<D: AsRef<[u8]>> {
@@ -134,42 +146,28 @@ pub enum PoseSource {
     Refined,
 }
 
-thread_local! {
-    /// Each compute thread's detector: its scratch space (the matcher's grid, lanes and
-    /// result buffers, sized for the largest frame so far) is kept from frame to frame.
-    static FRAME_DETECTOR: std::cell::RefCell<FrameDetector> =
-        std::cell::RefCell::new(FrameDetector::new());
-}
-
 /// Projects the map with the reported pose and its uncertainty, matches, refines the pose
-/// and matches again when the refinement is accepted, and clusters what stayed unmatched
-/// (`mapdelta_detect::FrameDetector`, one per compute thread). Stage times go into `times`.
+/// and matches again when the refinement is accepted, and clusters what stayed unmatched, on
+/// `frame_detector` (the compute worker's own: its scratch space, the matcher's grid, lanes
+/// and result buffers sized for the largest frame so far, is kept from frame to frame).
+/// Stage times go into `times`.
 pub fn detect(
+    frame_detector: &mut FrameDetector,
     det: &Detector<impl AsRef<[u8]>>,
     cam_from_world: &CamFromWorld,
     uncertainty: &PoseUncertainty,
     features: &FrameFeatures,
     times: &mut StageTimes,
 ) -> Result<FrameDetection, FrameDrop> {
-    let d = FRAME_DETECTOR
-        .with(|fd| {
-            // Never borrowed twice (nothing in `detect` calls back here); were it, a fresh
-            // detector would serve the frame instead of a panic.
-            let mut kept = fd.try_borrow_mut().ok();
-            let mut fresh = None;
-            let detector = match kept.as_deref_mut() {
-                Some(d) => d,
-                None => fresh.insert(FrameDetector::new()),
-            };
-            detector.detect(
-                &det.map,
-                &det.camera,
-                cam_from_world,
-                uncertainty,
-                features,
-                &det.frame,
-            )
-        })
+    let d = frame_detector
+        .detect(
+            &det.map,
+            &det.camera,
+            cam_from_world,
+            uncertainty,
+            features,
+            &det.frame,
+        )
         .map_err(|e| FrameDrop::new(DropReason::Detect, e.to_string()))?;
     let t = &d.timings;
     times.add(Stage::Project, t.projection_us);
