@@ -165,11 +165,7 @@ impl ClassifierConfig {
         base_dir: &Path,
         origin: &Path,
     ) -> Result<Self, ClassifyError> {
-        let mut config: ClassifierConfig =
-            toml::from_str(text).map_err(|e| ClassifyError::ConfigParse {
-                path: origin.to_path_buf(),
-                message: e.to_string(),
-            })?;
+        let mut config: ClassifierConfig = mapdelta_config::parse(text, origin, Ok)?;
         if config.model_path.is_relative() {
             config.model_path = base_dir.join(&config.model_path);
         }
@@ -182,11 +178,7 @@ impl ClassifierConfig {
 
     /// Reads and validates a TOML configuration file.
     pub fn from_toml_file(path: &Path) -> Result<Self, ClassifyError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ClassifyError::Io {
-            what: "classifier config",
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let text = mapdelta_config::read(path)?;
         let base = path.parent().unwrap_or_else(|| Path::new("."));
         Self::from_toml_str(&text, base, path)
     }

@@ -128,14 +128,10 @@ pub enum ClassifyError {
         /// The model's input height.
         expected_height_px: u32,
     },
-    /// A TOML configuration file does not parse.
-    #[error("config file {path}: {message}")]
-    ConfigParse {
-        /// The file (or `<string>` for in-memory text).
-        path: PathBuf,
-        /// The parser's message (with line and column).
-        message: String,
-    },
+    /// A TOML configuration file cannot be read or does not parse (unknown or mistyped key:
+    /// the error names the key, line and column).
+    #[error("config file {0}")]
+    Config(#[from] mapdelta_config::ConfigFileError),
     /// A configuration value is out of range or inconsistent.
     #[error("config {path}: {field}: {message}")]
     ConfigInvalid {

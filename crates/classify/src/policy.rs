@@ -66,20 +66,12 @@ pub const DEFAULT_POLICY_FILE: &str = "config/map_update_policy.toml";
 impl MapUpdatePolicy {
     /// Parses a policy from TOML text; `origin` names it in errors.
     pub fn from_toml_str(text: &str, origin: &Path) -> Result<Self, ClassifyError> {
-        toml::from_str(text).map_err(|e| ClassifyError::ConfigParse {
-            path: origin.to_path_buf(),
-            message: e.to_string(),
-        })
+        Ok(mapdelta_config::parse(text, origin, Ok)?)
     }
 
     /// Reads a policy file.
     pub fn from_toml_file(path: &Path) -> Result<Self, ClassifyError> {
-        let text = std::fs::read_to_string(path).map_err(|source| ClassifyError::Io {
-            what: "map-update policy",
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_toml_str(&text, path)
+        Ok(mapdelta_config::load(path, Ok)?)
     }
 
     /// The workspace's default policy file (as seen from this crate's sources).

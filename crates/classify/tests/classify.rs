@@ -360,7 +360,7 @@ fn documented_classifier_config_is_the_default() {
     assert_eq!(parsed, default_config());
     let err = ClassifierConfig::from_toml_str("bogus = 1\n", Path::new("."), Path::new("x.toml"))
         .expect_err("unknown");
-    assert!(matches!(err, ClassifyError::ConfigParse { .. }), "{err}");
+    assert!(matches!(err, ClassifyError::Config(ref e) if e.key == "bogus"), "{err}");
 }
 
 fn policy() -> mapdelta_classify::CompiledPolicy {
@@ -483,7 +483,7 @@ fn policy_validation_names_the_field() {
     let unknown = format!("{base}\nmin_featur_count = 3\n");
     assert!(matches!(
         MapUpdatePolicy::from_toml_str(&unknown, path),
-        Err(ClassifyError::ConfigParse { .. })
+        Err(ClassifyError::Config(ref e)) if e.reason.contains("min_featur_count")
     ));
     let policy = MapUpdatePolicy::from_toml_str(&base, path).expect("parse");
     let err = policy

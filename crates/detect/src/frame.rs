@@ -26,6 +26,8 @@ pub const DEFAULT_FIRST_PASS_MAX_FEATURES: usize = 500;
 
 /// Parameters of [`detect_frame`].
 #[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields, default))]
 pub struct FrameConfig {
     /// First-pass projection (radius from the reported pose's uncertainty).
     pub projection: ProjectionConfig,
@@ -70,6 +72,28 @@ impl Default for FrameConfig {
             regions: RegionConfig::default(),
             first_pass_max_features: DEFAULT_FIRST_PASS_MAX_FEATURES,
         }
+    }
+}
+
+impl FrameConfig {
+    /// Checks every part (the refinement only when enabled, as [`detect_frame`] uses it only
+    /// then); the error names the field, e.g. `MatchConfig::ratio`.
+    pub fn validate(&self) -> Result<(), DetectError> {
+        self.projection.validate()?;
+        self.matching.validate()?;
+        if self.refine_enabled {
+            self.refine.validate()?;
+        }
+        self.second_pass_radius.validate()?;
+        if !(self.second_pass_covariance_scale.is_finite() && self.second_pass_covariance_scale > 0.0)
+        {
+            return Err(DetectError::InvalidConfig {
+                field: "FrameConfig::second_pass_covariance_scale",
+                value: self.second_pass_covariance_scale.to_string(),
+                reason: "must be finite and > 0",
+            });
+        }
+        self.regions.validate()
     }
 }
 

@@ -24,6 +24,8 @@ use crate::projection::ProjectedPoint;
 
 /// Matching parameters.
 #[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields, default))]
 pub struct MatchConfig {
     /// Lowe's ratio `d1 / d2` (on plain, not squared, distances) below which the best candidate
     /// is accepted. In (0, 1]; 0.8 as ORB-SLAM and Lowe.

@@ -30,6 +30,8 @@ use crate::refine::CamFromWorld;
 
 /// Parameters of the multi-view test.
 #[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields, default))]
 pub struct ParallaxConfig {
     /// Largest distance of a candidate from the epipolar line, pixels.
     pub epipolar_px: f64,

@@ -529,6 +529,8 @@ pub fn largest_eigenvalue_sym2(m: &Matrix2<f64>) -> f64 {
 
 /// How the search radius of a projected point is chosen.
 #[derive(Debug, Clone, Copy, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case", deny_unknown_fields))]
 pub enum RadiusMode {
     /// The same radius for every point (the thesis' fixed small circle), pixels.
     Fixed {
@@ -628,6 +630,44 @@ impl RadiusMode {
         Ok(())
     }
 
+    /// The same rule with the keypoint noise set to `keypoint_sigma_px` (a fixed radius has
+    /// none and is returned as it is).
+    pub fn with_keypoint_sigma_px(self, keypoint_sigma_px: f64) -> Self {
+        match self {
+            RadiusMode::Fixed { .. } => self,
+            RadiusMode::FromCovariance {
+                sigma_factor,
+                min_radius_px,
+                max_radius_px,
+                ..
+            } => RadiusMode::FromCovariance {
+                sigma_factor,
+                min_radius_px,
+                max_radius_px,
+                keypoint_sigma_px,
+            },
+        }
+    }
+
+    /// The same rule with the clamp set to `max_radius_px` (a fixed radius has no clamp and
+    /// is returned as it is).
+    pub fn with_max_radius_px(self, max_radius_px: f64) -> Self {
+        match self {
+            RadiusMode::Fixed { .. } => self,
+            RadiusMode::FromCovariance {
+                sigma_factor,
+                min_radius_px,
+                keypoint_sigma_px,
+                ..
+            } => RadiusMode::FromCovariance {
+                sigma_factor,
+                min_radius_px,
+                max_radius_px,
+                keypoint_sigma_px,
+            },
+        }
+    }
+
     /// Keypoint noise added in quadrature (0 in fixed mode).
     pub fn keypoint_sigma_px(&self) -> f64 {
         match *self {
@@ -641,6 +681,8 @@ impl RadiusMode {
 
 /// Projection parameters.
 #[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields, default))]
 pub struct ProjectionConfig {
     /// Points closer than this along the optical axis are dropped, metres (> 0).
     pub near_m: f64,

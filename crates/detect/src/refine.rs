@@ -69,6 +69,8 @@ pub const SAMPLE_SIZE: usize = 4;
 
 /// Refinement parameters.
 #[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields, default))]
 pub struct RefineConfig {
     /// Reprojection error below which a match is an inlier, pixels.
     pub inlier_threshold_px: f64,

@@ -56,6 +56,8 @@ pub const DEFAULT_DEPTH_TOLERANCE: f32 = 0.1;
 
 /// Parameters of [`change_regions`].
 #[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields, default))]
 pub struct RegionConfig {
     /// DBSCAN radius over unmatched keypoints, pixels.
     pub eps_px: f64,

@@ -37,42 +37,51 @@ struct ExtractArgs {
     #[arg(long)]
     out: Option<PathBuf>,
     /// Feature cap (COLMAP's max_num_features).
-    #[arg(long, default_value_t = 8192)]
+    #[arg(long, default_value_t = SiftOptions::colmap().max_num_features)]
     max_num_features: usize,
     /// Keep the strongest features per cell of a COLS x ROWS grid instead of COLMAP's
     /// coarsest-levels-first rule, e.g. `--grid 8x6`.
     #[arg(long, value_parser = parse_grid)]
     grid: Option<(u32, u32)>,
     /// Downscale images whose larger side exceeds this (COLMAP's max_image_size).
-    #[arg(long, default_value_t = 3200)]
+    #[arg(long, default_value_t = SiftOptions::colmap().max_image_size)]
     max_image_size: usize,
     /// First octave (-1 doubles the image first).
-    #[arg(long, default_value_t = -1, allow_hyphen_values = true)]
+    #[arg(long, default_value_t = SiftOptions::colmap().first_octave, allow_hyphen_values = true)]
     first_octave: i32,
     /// Number of octaves.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = SiftOptions::colmap().num_octaves)]
     num_octaves: usize,
     /// Levels per octave.
-    #[arg(long, default_value_t = 3)]
+    #[arg(long, default_value_t = SiftOptions::colmap().octave_resolution)]
     octave_resolution: usize,
-    /// DoG peak threshold (default 0.02 / octave_resolution).
+    /// DoG peak threshold (default 0.02 / octave_resolution, COLMAP's rule).
     #[arg(long)]
     peak_threshold: Option<f64>,
     /// Edge threshold.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = SiftOptions::colmap().edge_threshold)]
     edge_threshold: f64,
     /// Orientations kept per keypoint.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = SiftOptions::colmap().max_num_orientations)]
     max_num_orientations: usize,
     /// Fix orientations to 0.
     #[arg(long)]
     upright: bool,
     /// Descriptor normalisation.
-    #[arg(long, value_enum, default_value_t = NormArg::L1Root)]
+    #[arg(long, value_enum, default_value_t = NormArg::from(SiftOptions::colmap().normalization))]
     normalization: NormArg,
     /// Worker threads.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = SiftOptions::colmap().num_threads)]
     threads: usize,
+}
+
+impl From<Normalization> for NormArg {
+    fn from(n: Normalization) -> Self {
+        match n {
+            Normalization::L1Root => NormArg::L1Root,
+            Normalization::L2 => NormArg::L2,
+        }
+    }
 }
 
 fn parse_grid(s: &str) -> Result<(u32, u32), String> {
@@ -103,31 +112,7 @@ fn output_path(image: &Path, out: Option<&Path>) -> anyhow::Result<PathBuf> {
 }
 
 fn extract(a: ExtractArgs) -> anyhow::Result<()> {
-    let options = SiftOptions {
-        max_image_size: a.max_image_size,
-        max_num_features: a.max_num_features,
-        cap: match a.grid {
-            Some((cells_x, cells_y)) => FeatureCap::Grid { cells_x, cells_y },
-            None => FeatureCap::ColmapLevels,
-        },
-        first_octave: a.first_octave,
-        num_octaves: a.num_octaves,
-        octave_resolution: a.octave_resolution,
-        peak_threshold: a
-            .peak_threshold
-            .unwrap_or(0.02 / a.octave_resolution.max(1) as f64),
-        edge_threshold: a.edge_threshold,
-        max_num_orientations: a.max_num_orientations,
-        upright: a.upright,
-        normalization: match a.normalization {
-            NormArg::L1Root => Normalization::L1Root,
-            NormArg::L2 => Normalization::L2,
-        },
-        roi: None,
-        num_threads: a.threads,
-        ..SiftOptions::default()
-    };
-    let mut extractor = Extractor::new(options).context("invalid SIFT options")?;
+    let mut extractor = Extractor::new(options(&a)).context("invalid SIFT options")?;
     if let Some(dir) = &a.out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
@@ -154,9 +139,72 @@ fn extract(a: ExtractArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The options the arguments give: COLMAP's ([`SiftOptions::colmap`]) with the flags applied.
+fn options(a: &ExtractArgs) -> SiftOptions {
+    SiftOptions {
+        max_image_size: a.max_image_size,
+        max_num_features: a.max_num_features,
+        cap: match a.grid {
+            Some((cells_x, cells_y)) => FeatureCap::Grid { cells_x, cells_y },
+            None => FeatureCap::ColmapLevels,
+        },
+        first_octave: a.first_octave,
+        num_octaves: a.num_octaves,
+        octave_resolution: a.octave_resolution,
+        peak_threshold: a
+            .peak_threshold
+            .unwrap_or(0.02 / a.octave_resolution.max(1) as f64),
+        edge_threshold: a.edge_threshold,
+        max_num_orientations: a.max_num_orientations,
+        upright: a.upright,
+        normalization: match a.normalization {
+            NormArg::L1Root => Normalization::L1Root,
+            NormArg::L2 => Normalization::L2,
+        },
+        roi: None,
+        num_threads: a.threads,
+        ..SiftOptions::colmap()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_default_flags_are_colmaps_options() {
+        #[derive(clap::Parser)]
+        struct W {
+            #[command(flatten)]
+            a: ExtractArgs,
+        }
+        use clap::Parser as _;
+        let w = W::parse_from(["x", "img.jpg"]);
+        assert_eq!(options(&w.a), SiftOptions::colmap());
+        let w = W::parse_from(["x", "--grid", "8x6", "--octave-resolution", "4", "img.jpg"]);
+        let o = options(&w.a);
+        assert_eq!(
+            o.cap,
+            FeatureCap::Grid {
+                cells_x: 8,
+                cells_y: 6
+            }
+        );
+        assert_eq!(o.peak_threshold, 0.02 / 4.0);
+    }
+
+    #[test]
+    fn zz_dump() {
+        #[derive(clap::Parser)]
+        struct W {
+            #[command(flatten)]
+            a: ExtractArgs,
+        }
+        use clap::Parser as _;
+        let w = W::parse_from(["x", "img.jpg"]);
+        let out = std::env::var("ZZ_OUT").expect("ZZ_OUT");
+        std::fs::write(format!("{out}.features.txt"), format!("{:#?}", options(&w.a))).expect("w");
+    }
 
     #[test]
     fn grid_and_paths() {

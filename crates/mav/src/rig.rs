@@ -22,11 +22,12 @@
 //! `R_enu_camera = R_enu_ned R_ned_body R_body_camera`,
 //! `C_enu = p_body_enu + R_enu_ned R_ned_body lever_arm`; COLMAP `cam_from_world` is its inverse.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use mapdelta_geom::camera::{Camera, CameraModel};
 use mapdelta_geom::pose::{CameraMount, Pose, World};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
+use mapdelta_config::{ConfigFileError, InvalidKey};
 use serde::Deserialize;
 
 use crate::buffer::VehiclePose;
@@ -40,36 +41,10 @@ pub const ROTATION_AGREEMENT_DEG: f64 = 1e-3;
 /// `pitch_down_deg` must match the rotation's optical axis within this, degrees.
 pub const PITCH_AGREEMENT_DEG: f64 = 0.05;
 
-/// A rig file that cannot be used.
-#[derive(Debug, thiserror::Error)]
-pub enum RigError {
-    /// Reading failed.
-    #[error("{path}: cannot read: {source}")]
-    Io {
-        /// File.
-        path: PathBuf,
-        /// Cause.
-        source: std::io::Error,
-    },
-    /// Not TOML of the expected shape (the message gives line and column).
-    #[error("{path}: {message}")]
-    Parse {
-        /// File.
-        path: PathBuf,
-        /// Parser message with line/column.
-        message: String,
-    },
-    /// A field has an invalid value.
-    #[error("{path}: {field}: {reason}")]
-    Field {
-        /// File.
-        path: PathBuf,
-        /// Field path, e.g. `camera_mount.R_body_camera`.
-        field: &'static str,
-        /// What is wrong.
-        reason: String,
-    },
-}
+/// A rig file that cannot be used: unreadable, not TOML of the expected shape, or a field
+/// with an invalid value (its key, e.g. `camera_mount.R_body_camera`, in
+/// [`ConfigFileError::key`]).
+pub type RigError = ConfigFileError;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -134,24 +109,17 @@ pub struct CameraPose {
 impl RigConfig {
     /// Read and validate a rig file.
     pub fn from_file(path: &Path) -> Result<Self, RigError> {
-        let text = std::fs::read_to_string(path).map_err(|source| RigError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::from_toml_str(&text, path)
+        mapdelta_config::load(path, Self::from_raw)
     }
 
     /// Parse and validate TOML text; `path` names the source in errors.
     pub fn from_toml_str(text: &str, path: &Path) -> Result<Self, RigError> {
-        let raw: RawRig = toml::from_str(text).map_err(|e| RigError::Parse {
-            path: path.to_path_buf(),
-            message: e.to_string(),
-        })?;
-        let field = |field: &'static str, reason: String| RigError::Field {
-            path: path.to_path_buf(),
-            field,
-            reason,
-        };
+        mapdelta_config::parse(text, path, Self::from_raw)
+    }
+
+    /// Validates the parsed file.
+    fn from_raw(raw: RawRig) -> Result<Self, InvalidKey> {
+        let field = |field: &'static str, reason: String| InvalidKey::new(field, reason);
         let model = CameraModel::from_name(&raw.camera.model)
             .map_err(|e| field("camera.model", e.to_string()))?;
         let camera = Camera::new(
@@ -319,7 +287,7 @@ mod tests {
 
     fn field_of(r: Result<RigConfig, RigError>) -> String {
         match r {
-            Err(RigError::Field { field, reason, .. }) => format!("{field}: {reason}"),
+            Err(e) if !e.key.is_empty() => format!("{}: {}", e.key, e.reason),
             Err(e) => format!("other: {e}"),
             Ok(_) => "ok".into(),
         }

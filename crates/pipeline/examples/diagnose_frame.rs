@@ -48,13 +48,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .map_err(|e| e.to_string())?;
     let bytes = std::fs::read(dir.join(&row.filename))?;
     let decoded = decode_frame(&bytes, None).map_err(|e| e.to_string())?;
-    let mut ex = mapdelta_sift::Extractor::new(cfg.sift.options())?;
+    let mut ex = mapdelta_sift::Extractor::new(cfg.sift.clone())?;
     let features = extract_features(&mut ex, &decoded.grey).map_err(|e| e.to_string())?;
     let unc = mapdelta_detect::PoseUncertainty {
         sigma_position_enu_m: paired.camera.sigma_center_enu_m.into(),
         sigma_attitude_rad: paired.camera.sigma_attitude_rad,
     };
-    let fc = cfg.frame_config();
+    let fc = cfg.detect.clone();
     let d = mapdelta_detect::detect_frame(
         &map,
         &rig.camera,

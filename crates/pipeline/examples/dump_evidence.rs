@@ -37,8 +37,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let rig = RigConfig::from_file(&fx.join("rig.toml"))?;
     let map = Map::open(&map_path)?;
     let meta = map.visibility();
-    let mut ex = mapdelta_sift::Extractor::new(cfg.sift.options())?;
-    let fc = cfg.frame_config();
+    let mut ex = mapdelta_sift::Extractor::new(cfg.sift.clone())?;
+    let fc = cfg.detect.clone();
     for flight in ["change", "nochange", "lighting"] {
         let dir = fx.join("flights").join(flight);
         let f = FlightDir::open(&dir)?;

@@ -341,7 +341,7 @@ fn new_workers<D: AsRef<[u8]>>(parts: &PipelineParts<D>) -> Result<Vec<Worker<D>
         .map(|_| {
             Worker::new(
                 parts.detector.clone(),
-                parts.cfg.sift.options(),
+                parts.cfg.sift.clone(),
                 parts.cfg.pipeline.require_camera_size,
                 keep_rgb,
             )

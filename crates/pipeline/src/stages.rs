@@ -129,9 +129,9 @@ impl<D: AsRef<[u8]>> Detector<D> {
         Self {
             map,
             camera,
-            frame: cfg.frame_config(),
-            parallax: cfg.parallax.enabled.then(|| cfg.parallax.to_detect()),
-            max_neighbour_gap_us: cfg.parallax.max_neighbour_gap_us,
+            frame: cfg.detect.clone(),
+            parallax: cfg.change.multi_view.then(|| cfg.change.parallax.clone()),
+            max_neighbour_gap_us: cfg.change.max_neighbour_gap_us,
         }
     }
 }

@@ -77,7 +77,7 @@ impl std::fmt::Debug for Extractor {
 impl Extractor {
     /// Validates the options and creates the thread pool.
     pub fn new(options: SiftOptions) -> Result<Self, SiftError> {
-        options.check()?;
+        options.validate()?;
         let pool = rayon::ThreadPoolBuilder::new()
             .num_threads(options.num_threads)
             .thread_name(|i| format!("sift-{i}"))

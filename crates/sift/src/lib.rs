@@ -33,4 +33,6 @@ pub mod text;
 pub use error::SiftError;
 pub use extractor::{Extractor, Features, Keypoint};
 pub use image::{grey_from_rgb_pixel, GreyImage};
-pub use options::{FeatureCap, Normalization, Roi, SiftOptions};
+pub use options::{
+    FeatureCap, Normalization, Roi, SiftOptions, ONBOARD_MAX_NUM_FEATURES, ONBOARD_NUM_THREADS,
+};

@@ -5,6 +5,8 @@ use crate::SiftError;
 /// How descriptors are normalised before the conversion to bytes (COLMAP's
 /// `SiftExtractionOptions::Normalization`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case", deny_unknown_fields))]
 pub enum Normalization {
     /// RootSIFT: `d <- sqrt(d / |d|_1)` (COLMAP's default).
     L1Root,
@@ -14,6 +16,8 @@ pub enum Normalization {
 
 /// Which features survive when more are detected than `max_num_features`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(rename_all = "snake_case", deny_unknown_fields))]
 pub enum FeatureCap {
     /// COLMAP's CPU rule: whole DoG levels are kept from the coarsest scale downwards until
     /// more than `max_num_features` keypoints (counted before orientation assignment) are
@@ -34,6 +38,8 @@ pub enum FeatureCap {
 /// A rectangle of the image to extract features from; keypoints are returned in full-image
 /// coordinates. Pixels outside it are ignored (borders are treated as image borders).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields))]
 pub struct Roi {
     /// Left column, pixels.
     pub x: usize,
@@ -46,8 +52,14 @@ pub struct Roi {
 }
 
 /// SIFT extraction options. [`Default`] gives COLMAP 3.8's `SiftExtractionOptions` defaults
-/// (CPU path).
+/// (CPU path, [`SiftOptions::colmap`]); [`SiftOptions::onboard`] is the pipeline's preset.
+///
+/// With the `serde` feature the options deserialize from a config table whose keys are the
+/// field names (unknown keys rejected, missing keys taking the [`Default`] value); `cap` is
+/// `"colmap_levels"` or `{ grid = { cells_x = 8, cells_y = 5 } }`.
 #[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields, default))]
 pub struct SiftOptions {
     /// Images whose larger side exceeds this are downscaled first (bilinear), and keypoints are
     /// scaled back (COLMAP: 3200).
@@ -103,10 +115,31 @@ impl Default for SiftOptions {
     }
 }
 
+/// Feature cap of [`SiftOptions::onboard`]: the chimney map was built with 1536.
+pub const ONBOARD_MAX_NUM_FEATURES: usize = 1536;
+/// SIFT threads per frame of [`SiftOptions::onboard`].
+pub const ONBOARD_NUM_THREADS: usize = 2;
+
 /// Largest accepted image side after optional downscaling (keeps every index in range).
 pub(crate) const MAX_SIDE: usize = 1 << 15;
 
 impl SiftOptions {
+    /// COLMAP 3.8's `SiftExtractionOptions` defaults (the same as [`Default`]): what
+    /// `mapdelta features extract` writes, for COLMAP's feature importer.
+    pub fn colmap() -> Self {
+        Self::default()
+    }
+
+    /// The onboard pipeline's preset: COLMAP's options with the chimney map's feature cap
+    /// ([`ONBOARD_MAX_NUM_FEATURES`]) and [`ONBOARD_NUM_THREADS`] threads per frame.
+    pub fn onboard() -> Self {
+        Self {
+            max_num_features: ONBOARD_MAX_NUM_FEATURES,
+            num_threads: ONBOARD_NUM_THREADS,
+            ..Self::default()
+        }
+    }
+
     /// COLMAP's defaults with `max_num_features` changed (e.g. 1536 for the chimney map).
     pub fn colmap_with_max_features(max_num_features: usize) -> Self {
         Self {
@@ -115,8 +148,9 @@ impl SiftOptions {
         }
     }
 
-    /// Checks every option (like COLMAP's `SiftExtractionOptions::Check`).
-    pub fn check(&self) -> Result<(), SiftError> {
+    /// Checks every option (like COLMAP's `SiftExtractionOptions::Check`); the error names
+    /// the field.
+    pub fn validate(&self) -> Result<(), SiftError> {
         let bad = |name: &'static str, reason: &str| {
             Err(SiftError::InvalidOption {
                 name,

@@ -25,8 +25,7 @@ mod view;
 use std::path::PathBuf;
 
 use mapdelta_detect::frame::FrameConfig;
-use mapdelta_detect::projection::{ProjectionConfig, RadiusMode};
-use mapdelta_detect::regions::RegionConfig;
+use mapdelta_detect::projection::ProjectionConfig;
 use mapdelta_detect::PoseUncertainty;
 
 pub use scene::Scene;
@@ -196,27 +195,27 @@ pub struct SimConfig {
 /// centimetres of point noise at 3-4 m (1 cm ~ 3 px).
 pub const SIM_KEYPOINT_SIGMA_PX: f64 = 4.0;
 
+/// Search-radius clamp of the simulator's second pass, pixels (the library default is 16; the
+/// simulator's larger keypoint noise needs more room).
+pub const SIM_SECOND_PASS_MAX_RADIUS_PX: f64 = 32.0;
+
 /// The detector settings the simulator uses for every trial (one detector for all noise
-/// levels): [`FrameConfig::default`] with [`SIM_KEYPOINT_SIGMA_PX`] in both passes' radii.
+/// levels): [`FrameConfig::default`] with [`SIM_KEYPOINT_SIGMA_PX`] in both passes' radii and
+/// the second pass clamped at [`SIM_SECOND_PASS_MAX_RADIUS_PX`].
 pub fn default_detector_config() -> FrameConfig {
     let base = FrameConfig::default();
     FrameConfig {
         projection: ProjectionConfig {
-            radius: RadiusMode::FromCovariance {
-                sigma_factor: 3.0,
-                min_radius_px: 4.0,
-                max_radius_px: 48.0,
-                keypoint_sigma_px: SIM_KEYPOINT_SIGMA_PX,
-            },
+            radius: base
+                .projection
+                .radius
+                .with_keypoint_sigma_px(SIM_KEYPOINT_SIGMA_PX),
             ..base.projection.clone()
         },
-        second_pass_radius: RadiusMode::FromCovariance {
-            sigma_factor: 3.0,
-            min_radius_px: 4.0,
-            max_radius_px: 32.0,
-            keypoint_sigma_px: SIM_KEYPOINT_SIGMA_PX,
-        },
-        regions: RegionConfig::default(),
+        second_pass_radius: base
+            .second_pass_radius
+            .with_keypoint_sigma_px(SIM_KEYPOINT_SIGMA_PX)
+            .with_max_radius_px(SIM_SECOND_PASS_MAX_RADIUS_PX),
         ..base
     }
 }
