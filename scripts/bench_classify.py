@@ -3,9 +3,8 @@
 
 Usage: python3 scripts/bench_classify.py [--rounds 3] [--runs 50] [--warmup 10] [VARIANT ...]
 
-Builds nothing: first run
-  CARGO_TARGET_DIR=/work/targets/classify cargo build --release -p mapdelta-classify --example bench_classify
-(or set BENCH_CLASSIFY_BIN). The Rust side stays loaded in one process; each round runs
+Builds the `bench_classify` bench target (crates/classify/benches/, bench = release profile)
+unless BENCH_CLASSIFY_BIN names a built one. The Rust side stays loaded in one process; each round runs
 `warmup` + `runs` inferences of one variant there, then the matching onnxruntime configuration
 here (1 intra-op thread unless the variant is multithreaded), alternating. Reported: per variant
 the median over rounds of the per-round median wall time, the same for the on-CPU time of the
@@ -19,6 +18,8 @@ import platform
 import statistics
 import subprocess
 import time
+
+from cargo_exe import cargo_exe
 
 import numpy as np
 import onnxruntime as ort
@@ -83,8 +84,8 @@ def main():
     ap.add_argument("variants", nargs="*")
     args = ap.parse_args()
     names = args.variants or list(VARIANTS)
-    binary = os.environ.get(
-        "BENCH_CLASSIFY_BIN", "/work/targets/classify/release/examples/bench_classify")
+    binary = os.environ.get("BENCH_CLASSIFY_BIN") or cargo_exe(
+        "bench", "mapdelta-classify", "bench_classify")
     proc = subprocess.Popen([binary, "serve", *names], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                             text=True, bufsize=1)
     ready = json.loads(proc.stdout.readline())

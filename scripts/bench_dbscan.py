@@ -6,13 +6,16 @@ For each case the same float32 points go to both; the script times scikit-learn'
 of a warmed-up runner, measured inside the binary), and checks that the labels are identical.
 
 Usage: python3 scripts/bench_dbscan.py [--reps N]
-Needs CARGO_TARGET_DIR (default /work/targets/cluster); builds the example in release mode.
+Needs CARGO_TARGET_DIR (default /work/targets/cluster); builds the `dbscan_bench` bench
+target (crates/dbscan/benches/) with the bench (= release) profile.
 """
 import argparse
 import os
 import subprocess
 import tempfile
 import time
+
+from cargo_exe import cargo_exe
 
 import numpy as np
 from sklearn.cluster import DBSCAN
@@ -40,9 +43,7 @@ def main():
     args = ap.parse_args()
     target = os.environ.get("CARGO_TARGET_DIR", "/work/targets/cluster")
     env = dict(os.environ, CARGO_TARGET_DIR=target)
-    subprocess.run(["cargo", "build", "--release", "-q", "-p", "mapdelta-dbscan",
-                    "--example", "dbscan_bench"], cwd=ROOT, env=env, check=True)
-    exe = os.path.join(target, "release", "examples", "dbscan_bench")
+    exe = cargo_exe("bench", "mapdelta-dbscan", "dbscan_bench", env=env)
     rng = np.random.default_rng(7)
     print(f"{'case':14} {'n':>6} {'eps':>5} {'min':>4} {'clusters':>8} "
           f"{'sklearn_ms':>10} {'rust_ms':>8} {'speedup':>8} labels")

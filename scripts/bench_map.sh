@@ -11,13 +11,14 @@ DIR="${MAPDELTA_BENCH_DIR:-/tmp/mapdelta-bench}"
 SIZES="${MAPDELTA_BENCH_SIZES:-50000,1000000,10000000}"
 export MAPDELTA_BENCH_DIR="$DIR" MAPDELTA_BENCH_SIZES="$SIZES"
 mkdir -p "$DIR"
-cargo build --release -p mapdelta-map --examples
+GEN=$(python3 scripts/cargo_exe.py bin mapdelta-tools gen_synthetic_map)
+RSS=$(python3 scripts/cargo_exe.py bench mapdelta-map map_rss)
 for n in ${SIZES//,/ }; do
-  [ -f "$DIR/synth_$n.mdm" ] || "$CARGO_TARGET_DIR/release/examples/gen_synthetic_map" "$n" "$DIR/synth_$n.mdm"
+  [ -f "$DIR/synth_$n.mdm" ] || "$GEN" "$n" "$DIR/synth_$n.mdm"
 done
 cargo bench -p mapdelta-map --bench map
 for n in ${SIZES//,/ }; do
-  "$CARGO_TARGET_DIR/release/examples/map_rss" "$DIR/synth_$n.mdm" mmap
+  "$RSS" "$DIR/synth_$n.mdm" mmap
 done
 last="${SIZES##*,}"
-"$CARGO_TARGET_DIR/release/examples/map_rss" "$DIR/synth_$last.mdm" read
+"$RSS" "$DIR/synth_$last.mdm" read

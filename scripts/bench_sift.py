@@ -1,10 +1,10 @@
 #!/usr/bin/env python3
-"""Side-by-side SIFT benchmark: mapdelta-sift (examples/bench_sift) vs OpenCV's SIFT, on the
+"""Side-by-side SIFT benchmark: mapdelta-sift (benches/bench_sift) vs OpenCV's SIFT, on the
 same grey images, 1 and 2 threads, 1280x720 and 3840x2160.
 
 usage: scripts/bench_sift.py [--reps N] [--bin PATH] [--rust-peer]
-  --bin defaults to $CARGO_TARGET_DIR/release/examples/bench_sift (build it with
-  `cargo build --release -p mapdelta-sift --example bench_sift`).
+  --bin defaults to the `bench_sift` bench target of mapdelta-sift, built here with
+  `cargo bench --no-run -p mapdelta-sift --bench bench_sift` (bench = release profile).
   --rust-peer also builds and times the `sift-features` crate (scripts/peers/sift_features_peer,
   target dir $PEER_TARGET_DIR, default /var/cache/mapdelta/target-peer), single thread.
 
@@ -19,6 +19,8 @@ import pathlib
 import subprocess
 import sys
 import tempfile
+
+from cargo_exe import cargo_exe
 
 FRAME = pathlib.Path(__file__).resolve().parents[2] / "shared/fixtures/chimney/flights/change/frames/0000.jpg"
 
@@ -45,8 +47,8 @@ print(json.dumps({"impl": "opencv " + cv2.__version__, "width": img.shape[1], "h
 def main() -> None:
     args = sys.argv[1:]
     reps = int(args[args.index("--reps") + 1]) if "--reps" in args else 3
-    target = os.environ.get("CARGO_TARGET_DIR", str(pathlib.Path(__file__).resolve().parents[1] / "target"))
-    binary = args[args.index("--bin") + 1] if "--bin" in args else f"{target}/release/examples/bench_sift"
+    binary = (args[args.index("--bin") + 1] if "--bin" in args
+              else cargo_exe("bench", "mapdelta-sift", "bench_sift"))
     import cv2
 
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="bench_sift_"))

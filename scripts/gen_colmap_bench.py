@@ -7,7 +7,7 @@ docs/benchmarks.md. The Python peer is the struct reader of gen_colmap_small_fix
 straightforward split()/float() TXT reader, and sqlite3 + numpy fancy indexing.
 
 Usage: python3 scripts/gen_colmap_bench.py [--map ../shared/fixtures/chimney/map] [--repeats 5]
-       (builds and runs `cargo run --release -p mapdelta-colmap --example colmap_load_timing`;
+       (builds and runs the `colmap_load_timing` bench target of mapdelta-colmap;
         set CARGO_TARGET_DIR as usual)
 """
 import argparse
@@ -22,6 +22,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from gen_colmap_small_fixture import read_model  # noqa: E402
+from cargo_exe import cargo_exe  # noqa: E402
 
 
 def read_text(d):
@@ -86,7 +87,7 @@ def main():
     m = os.path.abspath(args.map)
 
     out = subprocess.run(
-        ["cargo", "run", "--quiet", "--release", "-p", "mapdelta-colmap", "--example", "colmap_load_timing", "--", m, str(args.repeats)],
+        [cargo_exe("bench", "mapdelta-colmap", "colmap_load_timing"), m, str(args.repeats)],
         cwd=root, check=True, capture_output=True, text=True).stdout
     rust = {r["step"]: r for r in map(json.loads, out.splitlines())}
 

@@ -2,7 +2,7 @@
 """Side-by-side: mapdelta-mav's .tlog reader vs pymavlink on the same file, same machine.
 
 Builds a long tlog by repeating the chimney `change` flight (records unchanged), runs
-`cargo run --release -p mapdelta-mav --example mav_bench` on it and pymavlink's tlog reader
+the `mav_bench` bench target of mapdelta-mav on it and pymavlink's tlog reader
 (CRC-checked decode of every message), and prints both throughputs and the ratio.
 
 usage: CARGO_TARGET_DIR=... python3 scripts/mav_bench.py [REPEATS]
@@ -14,6 +14,8 @@ import subprocess
 import sys
 import tempfile
 import time
+
+from cargo_exe import cargo_exe
 
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
@@ -51,7 +53,7 @@ def main():
         with open(path, "wb") as f:
             f.write(one * repeats)
         out = subprocess.run(
-            ["cargo", "run", "-q", "--release", "-p", "mapdelta-mav", "--example", "mav_bench", "--",
+            [cargo_exe("bench", "mapdelta-mav", "mav_bench"),
              path, os.path.join(FIX, "rig.toml"), os.path.join(FLIGHT, "frames.csv"),
              f"{o['lat_deg']},{o['lon_deg']},{o['h_ellipsoid_m']}"],
             cwd=ROOT, check=True, capture_output=True, text=True)

@@ -7,7 +7,7 @@
 //! * JPEG path: decoding the JPEG with the `image` crate changes pixels by a level or two; the
 //!   issue's agreement metrics must still meet their goals.
 //!
-//! The full report over all four fixture images is `examples/sift_report.rs`.
+//! The full report over all four fixture images is `crates/tools/src/bin/sift_report.rs`.
 
 mod support;
 

@@ -1,5 +1,5 @@
 //! The goals on a few seeds of each trial (the 20-seed figures are in
-//! docs/benchmarks.md, made with `examples/sim_sweep.rs`): recall 1 and precision 1 at
+//! docs/benchmarks.md, made with `crates/tools/src/bin/sim_sweep.rs`): recall 1 and precision 1 at
 //! IoU >= 0.5, mean IoU >= 0.7, no false region in change-free views.
 
 use mapdelta_sim::scene::default_fixture_dir;

@@ -1,5 +1,5 @@
 //! Comparison of our features with COLMAP's (shared by the `colmap_compat` test and the
-//! `sift_report` example). Reads COLMAP's database with rusqlite and the model's poses from
+//! `sift_report` tool in crates/tools). Reads COLMAP's database with rusqlite and the model's poses from
 //! `sparse_txt`.
 
 #![allow(dead_code, clippy::needless_range_loop)]

@@ -1,7 +1,7 @@
 //! Replays the three chimney fixture flights at `--speed max` through the library pipeline
 //! and prints per-frame diagnostics and the score (precision / recall / false regions).
 //!
-//! `cargo run --release -p mapdelta-pipeline --example eval_fixture -- [CONFIG] [MAP]`
+//! `cargo run --release -p mapdelta-tools --bin eval_fixture -- [CONFIG] [MAP]`
 //! (MAP is built from the fixture's COLMAP model when it does not exist yet).
 
 use std::path::{Path, PathBuf};

@@ -1,6 +1,7 @@
 //! Times loading a COLMAP model (TXT and BIN) and its database's track descriptors.
 //!
-//! `cargo run --release -p mapdelta-colmap --example colmap_load_timing -- MAP_DIR [REPEATS]`
+//! `colmap_load_timing MAP_DIR [REPEATS]` (built by `cargo bench --no-run -p mapdelta-colmap
+//! --bench colmap_load_timing`)
 //! where `MAP_DIR` holds `sparse/`, `sparse_txt/` and `database.db` (the chimney fixture
 //! layout). Prints one JSON object per line: `{"step": .., "best_s": .., "items": ..}`, the
 //! best of `REPEATS` (default 5) runs. `scripts/gen_colmap_bench.py` runs it side by side with

@@ -1,5 +1,6 @@
 //! Peak memory of opening a map and running one frustum query, next to the file size:
-//! `cargo run --release -p mapdelta-map --example map_rss -- FILE [mmap|read]`.
+//! `map_rss FILE [mmap|read]` (built by
+//! `cargo bench --no-run -p mapdelta-map --bench map_rss`).
 //!
 //! `mmap` (default) opens with `Map::open`; `read` is the peer that reads the whole file into
 //! memory first. The query touches the positions and descriptors of every returned point (as

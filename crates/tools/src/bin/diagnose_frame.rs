@@ -1,8 +1,8 @@
 //! Diagnostics for one fixture frame: features inside / outside the ground-truth box, their
 //! match status, and every DBSCAN candidate cluster with its score components.
 //!
-//! `cargo run --release -p mapdelta-pipeline --example diagnose_frame -- FLIGHT SEQ [CONFIG] [MAP]`
-//! (MAP as left by the `eval_fixture` example).
+//! `cargo run --release -p mapdelta-tools --bin diagnose_frame -- FLIGHT SEQ [CONFIG] [MAP]`
+//! (MAP as left by the `eval_fixture` tool).
 
 use std::path::{Path, PathBuf};
 

@@ -1,5 +1,5 @@
 //! Benchmark driver for `scripts/bench_classify.py` (tract side of the tract-vs-onnxruntime
-//! comparison). Build with `cargo build --release -p mapdelta-classify --example bench_classify`.
+//! comparison). Build with `cargo bench --no-run -p mapdelta-classify --bench bench_classify`.
 //!
 //! * `bench_classify serve` loads every variant, prints one JSON line `{"ready": ...}` with load
 //!   times and plan statistics, then answers stdin commands `round <variant> <warmup> <runs>` with

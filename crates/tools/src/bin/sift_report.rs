@@ -1,11 +1,11 @@
 //! Prints how our SIFT features compare with COLMAP's on the chimney fixture.
 //!
-//! `cargo run --release -p mapdelta-sift --example sift_report -- [--grey-dir DIR] [--threads N]`
+//! `cargo run --release -p mapdelta-tools --bin sift_report -- [--grey-dir DIR] [--threads N]`
 //!
 //! `--grey-dir DIR` reads `DIR/<image>.pgm` (binary P5) instead of decoding the JPEG, e.g. a
 //! decode made like COLMAP's (see `scripts/sift_decode_like_colmap.py`).
 
-#[path = "../tests/support/compare.rs"]
+#[path = "../../../sift/tests/support/compare.rs"]
 mod compare;
 
 use std::path::{Path, PathBuf};
@@ -55,7 +55,7 @@ fn main() -> Result<(), String> {
         }
         i += 1;
     }
-    let fx = compare::fixture_dir();
+    let fx = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/chimney");
     let db = rusqlite::Connection::open_with_flags(
         fx.join("map/database.db"),
         rusqlite::OpenFlags::SQLITE_OPEN_READ_ONLY,

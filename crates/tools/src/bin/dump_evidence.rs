@@ -3,8 +3,8 @@
 //! final pass with their seen flag and depth, the final pose and the ground-truth boxes. For
 //! offline study of the change score (e.g. in Python).
 //!
-//! `cargo run --release -p mapdelta-pipeline --example dump_evidence -- OUT_DIR [CONFIG] [MAP]`
-//! (MAP as left by the `eval_fixture` example).
+//! `cargo run --release -p mapdelta-tools --bin dump_evidence -- OUT_DIR [CONFIG] [MAP]`
+//! (MAP as left by the `eval_fixture` tool).
 
 use std::path::{Path, PathBuf};
 

@@ -1,5 +1,5 @@
 //! Writes a synthetic city-block map of N points (for benchmarks):
-//! `cargo run --release -p mapdelta-map --example gen_synthetic_map -- N OUT.mdm [SEED]`.
+//! `cargo run --release -p mapdelta-tools --bin gen_synthetic_map -- N OUT.mdm [SEED]`.
 //! The same generator backs the hidden `mapdelta map synth` subcommand.
 
 use std::path::PathBuf;
