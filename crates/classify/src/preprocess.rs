@@ -8,65 +8,30 @@ use crate::error::ClassifyError;
 /// Fixed-point precision of the resampling weights, as Pillow's `Resample.c` (32 - 8 - 2).
 const PRECISION_BITS: u32 = 22;
 
-/// An axis-aligned box in image pixel coordinates: x to the right, y down, origin at the top-left
-/// corner of the top-left pixel; `max` edges are exclusive (a pixel `i` spans `[i, i + 1)`).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PixelBox {
-    /// Left edge.
-    pub x_min_px: f64,
-    /// Top edge.
-    pub y_min_px: f64,
-    /// Right edge.
-    pub x_max_px: f64,
-    /// Bottom edge.
-    pub y_max_px: f64,
+pub use mapdelta_types::PixelBox;
+
+/// `Ok(())` when `region` is non-empty and inside a `width_px` x `height_px` image.
+pub(crate) fn check_inside(
+    region: &PixelBox,
+    width_px: u32,
+    height_px: u32,
+) -> Result<(), ClassifyError> {
+    if region.is_inside_image(width_px, height_px) {
+        Ok(())
+    } else {
+        Err(region_invalid(region.to_array(), width_px, height_px))
+    }
 }
 
-impl PixelBox {
-    /// Width.
-    pub fn width_px(&self) -> f64 {
-        self.x_max_px - self.x_min_px
-    }
-    /// Height.
-    pub fn height_px(&self) -> f64 {
-        self.y_max_px - self.y_min_px
-    }
-    /// The whole of a `width_px` x `height_px` image.
-    pub fn whole(width_px: u32, height_px: u32) -> Self {
-        PixelBox {
-            x_min_px: 0.0,
-            y_min_px: 0.0,
-            x_max_px: f64::from(width_px),
-            y_max_px: f64::from(height_px),
-        }
-    }
-    /// `Ok(())` when the box is finite, non-empty and inside a `width_px` x `height_px` image.
-    pub fn check_inside(&self, width_px: u32, height_px: u32) -> Result<(), ClassifyError> {
-        let finite = [self.x_min_px, self.y_min_px, self.x_max_px, self.y_max_px]
-            .iter()
-            .all(|v| v.is_finite());
-        let ok = finite
-            && self.x_min_px >= 0.0
-            && self.y_min_px >= 0.0
-            && self.x_max_px <= f64::from(width_px)
-            && self.y_max_px <= f64::from(height_px)
-            && self.width_px() > 0.0
-            && self.height_px() > 0.0;
-        if ok {
-            Ok(())
-        } else {
-            Err(self.invalid(width_px, height_px))
-        }
-    }
-    fn invalid(&self, width_px: u32, height_px: u32) -> ClassifyError {
-        ClassifyError::RegionInvalid {
-            x_min_px: self.x_min_px,
-            y_min_px: self.y_min_px,
-            x_max_px: self.x_max_px,
-            y_max_px: self.y_max_px,
-            width_px,
-            height_px,
-        }
+/// [`ClassifyError::RegionInvalid`] for `[x_min, y_min, x_max, y_max]` in an image of that size.
+fn region_invalid(b: [f64; 4], width_px: u32, height_px: u32) -> ClassifyError {
+    ClassifyError::RegionInvalid {
+        x_min_px: b[0],
+        y_min_px: b[1],
+        x_max_px: b[2],
+        y_max_px: b[3],
+        width_px,
+        height_px,
     }
 }
 
@@ -154,13 +119,13 @@ pub fn resample_bilinear(
             height_px: in_h.min(out_height_px),
         });
     }
-    src_box.check_inside(in_w, in_h)?;
+    check_inside(&src_box, in_w, in_h)?;
     let (in_w, in_h) = (in_w as usize, in_h as usize);
     let (out_w, out_h) = (out_width_px as usize, out_height_px as usize);
-    let need_h = out_w != in_w || src_box.x_min_px != 0.0 || src_box.x_max_px != out_w as f64;
-    let need_v = out_h != in_h || src_box.y_min_px != 0.0 || src_box.y_max_px != out_h as f64;
-    let horiz = axis_coeffs(in_w, src_box.x_min_px, src_box.x_max_px, out_w);
-    let vert = axis_coeffs(in_h, src_box.y_min_px, src_box.y_max_px, out_h);
+    let need_h = out_w != in_w || src_box.x_min_px() != 0.0 || src_box.x_max_px() != out_w as f64;
+    let need_v = out_h != in_h || src_box.y_min_px() != 0.0 || src_box.y_max_px() != out_h as f64;
+    let horiz = axis_coeffs(in_w, src_box.x_min_px(), src_box.x_max_px(), out_w);
+    let vert = axis_coeffs(in_h, src_box.y_min_px(), src_box.y_max_px(), out_h);
     let src_px: &[u8] = src.as_raw();
 
     // Horizontal pass over the source rows the vertical pass will read.
@@ -280,23 +245,24 @@ pub fn context_window(
     context_fraction: f64,
     min_side_px: f64,
 ) -> Result<PixelBox, ClassifyError> {
-    region.check_inside(width_px, height_px)?;
+    check_inside(&region, width_px, height_px)?;
     let (w, h) = (f64::from(width_px), f64::from(height_px));
     let longer = region.width_px().max(region.height_px());
     let side = (longer * (1.0 + 2.0 * context_fraction))
         .max(min_side_px)
         .min(w.min(h));
-    let cx = 0.5 * (region.x_min_px + region.x_max_px);
-    let cy = 0.5 * (region.y_min_px + region.y_max_px);
+    let cx = 0.5 * (region.x_min_px() + region.x_max_px());
+    let cy = 0.5 * (region.y_min_px() + region.y_max_px());
     let x_min = (cx - 0.5 * side).clamp(0.0, w - side);
     let y_min = (cy - 0.5 * side).clamp(0.0, h - side);
-    let window = PixelBox {
-        x_min_px: x_min,
-        y_min_px: y_min,
-        x_max_px: x_min + side,
-        y_max_px: y_min + side,
-    };
-    window.check_inside(width_px, height_px)?;
+    let window = PixelBox::new(x_min, y_min, x_min + side, y_min + side).map_err(|e| {
+        region_invalid(
+            [e.x_min_px, e.y_min_px, e.x_max_px, e.y_max_px],
+            width_px,
+            height_px,
+        )
+    })?;
+    check_inside(&window, width_px, height_px)?;
     Ok(window)
 }
 
@@ -344,31 +310,12 @@ mod tests {
     #[test]
     fn bad_boxes_are_errors_not_panics() {
         let img = gradient(10, 10);
+        // A box with a non-finite edge cannot be made at all.
+        assert!(PixelBox::new(f64::NAN, 0.0, 3.0, 5.0).is_err());
         for b in [
-            PixelBox {
-                x_min_px: -1.0,
-                y_min_px: 0.0,
-                x_max_px: 5.0,
-                y_max_px: 5.0,
-            },
-            PixelBox {
-                x_min_px: 0.0,
-                y_min_px: 0.0,
-                x_max_px: 11.0,
-                y_max_px: 5.0,
-            },
-            PixelBox {
-                x_min_px: 3.0,
-                y_min_px: 0.0,
-                x_max_px: 3.0,
-                y_max_px: 5.0,
-            },
-            PixelBox {
-                x_min_px: f64::NAN,
-                y_min_px: 0.0,
-                x_max_px: 3.0,
-                y_max_px: 5.0,
-            },
+            PixelBox::new(-1.0, 0.0, 5.0, 5.0).expect("box"),
+            PixelBox::new(0.0, 0.0, 11.0, 5.0).expect("box"),
+            PixelBox::new(3.0, 0.0, 3.0, 5.0).expect("box"),
         ] {
             assert!(matches!(
                 resample_bilinear(&img, b, 4, 4),
@@ -394,43 +341,28 @@ mod tests {
 
     #[test]
     fn context_window_is_square_padded_and_inside() {
-        let region = PixelBox {
-            x_min_px: 100.0,
-            y_min_px: 50.0,
-            x_max_px: 140.0,
-            y_max_px: 70.0,
-        };
+        let region = PixelBox::new(100.0, 50.0, 140.0, 70.0).expect("box");
         let win = context_window(region, 640, 480, 0.25, 16.0).expect("window");
         assert!((win.width_px() - 60.0).abs() < 1e-9 && (win.height_px() - 60.0).abs() < 1e-9);
-        assert!((win.x_min_px - 90.0).abs() < 1e-9 && (win.y_min_px - 30.0).abs() < 1e-9);
+        assert!((win.x_min_px() - 90.0).abs() < 1e-9 && (win.y_min_px() - 30.0).abs() < 1e-9);
         // Near a corner: shifted inside, same size.
-        let corner = PixelBox {
-            x_min_px: 0.0,
-            y_min_px: 0.0,
-            x_max_px: 10.0,
-            y_max_px: 10.0,
-        };
+        let corner = PixelBox::new(0.0, 0.0, 10.0, 10.0).expect("box");
         let win = context_window(corner, 640, 480, 0.25, 64.0).expect("window");
         assert_eq!(
-            (win.x_min_px, win.y_min_px, win.x_max_px, win.y_max_px),
+            (
+                win.x_min_px(),
+                win.y_min_px(),
+                win.x_max_px(),
+                win.y_max_px()
+            ),
             (0.0, 0.0, 64.0, 64.0)
         );
         // Larger than the image: clamped to the shorter side.
-        let big = PixelBox {
-            x_min_px: 0.0,
-            y_min_px: 0.0,
-            x_max_px: 640.0,
-            y_max_px: 100.0,
-        };
+        let big = PixelBox::new(0.0, 0.0, 640.0, 100.0).expect("box");
         let win = context_window(big, 640, 480, 0.25, 64.0).expect("window");
         assert_eq!(win.width_px(), 480.0);
         assert!(context_window(
-            PixelBox {
-                x_min_px: 5.0,
-                y_min_px: 5.0,
-                x_max_px: 5.0,
-                y_max_px: 9.0
-            },
+            PixelBox::new(5.0, 5.0, 5.0, 9.0).expect("box"),
             64,
             64,
             0.25,

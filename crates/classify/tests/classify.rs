@@ -153,12 +153,7 @@ fn rust_preprocessing_equals_pillow_reference() {
             .iter()
             .map(|v| v.as_f64().expect("f"))
             .collect();
-        let window = PixelBox {
-            x_min_px: b[0],
-            y_min_px: b[1],
-            x_max_px: b[2],
-            y_max_px: b[3],
-        };
+        let window = PixelBox::new(b[0], b[1], b[2], b[3]).expect("box");
         let crop = resample_bilinear(&photo, window, 224, 224).expect("crop");
         let (max, count) =
             max_abs_u8_diff(&crop, &image(rec["crop_ref224"].as_str().expect("ref")));
@@ -191,18 +186,8 @@ fn own_preprocessing_of_photos_gives_reference_top5_and_batches_agree() {
         let (w, h) = photo.dimensions();
         let (w, h) = (f64::from(w), f64::from(h));
         for region in [
-            PixelBox {
-                x_min_px: 0.3 * w,
-                y_min_px: 0.2 * h,
-                x_max_px: 0.7 * w,
-                y_max_px: 0.8 * h,
-            },
-            PixelBox {
-                x_min_px: 0.0,
-                y_min_px: 0.0,
-                x_max_px: 20.0,
-                y_max_px: 15.0,
-            },
+            PixelBox::new(0.3 * w, 0.2 * h, 0.7 * w, 0.8 * h).expect("box"),
+            PixelBox::new(0.0, 0.0, 20.0, 15.0).expect("box"),
         ] {
             inputs.push(single.prepare_region(&photo, region).expect("region"));
         }

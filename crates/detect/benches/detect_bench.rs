@@ -38,7 +38,7 @@ use mapdelta_detect::projection::{
 };
 use mapdelta_detect::refine::{perturb_left, refine_pose, CamFromWorld, Correspondence};
 use mapdelta_detect::regions::change_regions;
-use mapdelta_detect::{Descriptor, FrameFeatures, Keypoint};
+use mapdelta_detect::{Descriptor, FrameFeatures, Keypoint, Stage};
 use mapdelta_geom::camera::{Camera, CameraModel};
 use mapdelta_geom::geodesy::Geodetic;
 use mapdelta_map::build::visibility_from_centers;
@@ -382,12 +382,13 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
     let mut t_total = Vec::new();
     for _ in 0..reps {
         let d = detect_frame(&s.map, &s.camera, &s.reported, &unc, &s.features, &cfg)?;
-        t_proj.push(d.timings.projection_us as f64);
-        t_match.push(d.timings.matching_us as f64);
-        t_refine.push(d.timings.refinement_us as f64);
-        t_second.push(d.timings.second_pass_us as f64);
-        t_regions.push(d.timings.regions_us as f64);
-        t_total.push(d.timings.total_us as f64);
+        let stage_us = |s: Stage| d.timings.get(s).unwrap_or(0) as f64;
+        t_proj.push(stage_us(Stage::Project));
+        t_match.push(stage_us(Stage::Match));
+        t_refine.push(stage_us(Stage::Refine));
+        t_second.push(stage_us(Stage::SecondPass));
+        t_regions.push(stage_us(Stage::Regions));
+        t_total.push(d.total_us as f64);
     }
     // Stages alone, wall and thread-CPU time.
     let cov = PoseCovariance::from_uncertainty(&unc, &s.reported.rotation_matrix())?;

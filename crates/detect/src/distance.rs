@@ -14,11 +14,7 @@
 //! Every path returns exactly the same integer as the scalar reference (tests check this on
 //! random and extreme inputs, on every path the machine can run).
 
-/// Length of a SIFT descriptor in bytes.
-pub const DESCRIPTOR_LEN: usize = 128;
-
-/// A SIFT descriptor: 128 unsigned bytes.
-pub type Descriptor = [u8; DESCRIPTOR_LEN];
+pub use mapdelta_types::{Descriptor, DESCRIPTOR_LEN};
 
 /// The largest squared distance two descriptors can have (`128 * 255^2`).
 pub const MAX_DISTANCE_SQ: u32 = (DESCRIPTOR_LEN as u32) * 255 * 255;

@@ -2,20 +2,7 @@
 
 use crate::distance::Descriptor;
 use crate::error::DetectError;
-
-/// One keypoint in pixel coordinates (COLMAP convention: origin at the top-left image corner,
-/// centre of the first pixel at (0.5, 0.5)).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Keypoint {
-    /// Column, pixels.
-    pub x_px: f32,
-    /// Row, pixels.
-    pub y_px: f32,
-    /// Scale (SIFT sigma as COLMAP reports it, `sqrt(|det A|)` of the affine shape), pixels.
-    pub scale_px: f32,
-    /// Orientation, radians.
-    pub orientation_rad: f32,
-}
+pub use mapdelta_types::Keypoint;
 
 /// Keypoints and descriptors of a frame, index-aligned: `descriptors[i]` describes
 /// `keypoints[i]`.

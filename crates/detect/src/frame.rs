@@ -5,6 +5,7 @@ use std::time::Instant;
 
 use mapdelta_geom::camera::Camera;
 use mapdelta_map::Map;
+use mapdelta_types::{micros, Stage, StageTimes};
 use nalgebra::{Vector2, Vector3};
 
 use crate::error::DetectError;
@@ -97,23 +98,6 @@ impl FrameConfig {
     }
 }
 
-/// Wall-clock time of each stage, microseconds.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
-pub struct StageTimings {
-    /// First projection.
-    pub projection_us: u64,
-    /// First matching pass.
-    pub matching_us: u64,
-    /// Pose refinement.
-    pub refinement_us: u64,
-    /// Second projection + matching (0 if not run).
-    pub second_pass_us: u64,
-    /// Clustering and scoring.
-    pub regions_us: u64,
-    /// Everything.
-    pub total_us: u64,
-}
-
 /// Result of [`detect_frame`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct FrameDetection {
@@ -131,8 +115,13 @@ pub struct FrameDetection {
     pub second_pass: bool,
     /// Change regions.
     pub regions: Vec<ChangeRegion>,
-    /// Stage timings.
-    pub timings: StageTimings,
+    /// Wall-clock time of each stage that ran: [`Stage::Project`] (first projection, plus the
+    /// fallback re-projection), [`Stage::Match`] (first pass, plus the fallback pass),
+    /// [`Stage::Refine`] (when enabled), [`Stage::SecondPass`] (projection + matching, when it
+    /// ran) and [`Stage::Regions`] (clustering and scoring).
+    pub timings: StageTimes,
+    /// Wall-clock time of the whole chain, microseconds.
+    pub total_us: u64,
 }
 
 /// How the first pass is restricted when the frame has more than
@@ -273,10 +262,6 @@ impl FirstPassPlan {
     }
 }
 
-fn micros(since: Instant) -> u64 {
-    u64::try_from(since.elapsed().as_micros()).unwrap_or(u64::MAX)
-}
-
 /// 2D-3D correspondences of matches (map positions, keypoint pixels). Matches naming a
 /// feature or map point that does not exist are errors.
 pub fn correspondences_of<D: AsRef<[u8]>>(
@@ -367,7 +352,7 @@ impl FrameDetector {
             });
         }
         let start = Instant::now();
-        let mut timings = StageTimings::default();
+        let mut timings = StageTimes::default();
 
         let plan = FirstPassPlan::for_frame(camera, features, cfg);
 
@@ -394,7 +379,7 @@ impl FrameDetector {
                 None,
             ),
         };
-        timings.projection_us = micros(t);
+        timings.add(Stage::Project, micros(t.elapsed()));
 
         // First pass: all features, or the plan's.
         let t = Instant::now();
@@ -423,7 +408,7 @@ impl FrameDetector {
                     .unwrap_or(u32::MAX);
             }
         }
-        timings.matching_us = micros(t);
+        timings.add(Stage::Match, micros(t.elapsed()));
         let first_pass_matches = matches.matches.len();
 
         let mut pose = *reported;
@@ -433,7 +418,7 @@ impl FrameDetector {
             let t = Instant::now();
             let corr = correspondences_of(map, features, &matches)?;
             let r = refine_pose(camera, reported, &corr, &cfg.refine)?;
-            timings.refinement_us = micros(t);
+            timings.add(Stage::Refine, micros(t.elapsed()));
             if let (true, Some(rcov)) = (r.accepted, r.covariance) {
                 let t = Instant::now();
                 let scaled = PoseCovariance {
@@ -450,7 +435,7 @@ impl FrameDetector {
                     features,
                     &cfg.matching,
                 )?;
-                timings.second_pass_us = micros(t);
+                timings.add(Stage::SecondPass, micros(t.elapsed()));
                 pose = r.pose;
                 second_pass = true;
             }
@@ -469,7 +454,7 @@ impl FrameDetector {
             };
             projection = reproject(&projection, map, camera, reported, &cov, &cfg.projection)?;
             projection.stats = stats;
-            timings.projection_us += micros(t);
+            timings.add(Stage::Project, micros(t.elapsed()));
             let t = Instant::now();
             matches = matcher.run(
                 &projection.points,
@@ -477,7 +462,7 @@ impl FrameDetector {
                 features,
                 &cfg.matching,
             )?;
-            timings.matching_us += micros(t);
+            timings.add(Stage::Match, micros(t.elapsed()));
         }
 
         let t = Instant::now();
@@ -488,8 +473,8 @@ impl FrameDetector {
             (camera.width_px(), camera.height_px()),
             &cfg.regions,
         )?;
-        timings.regions_us = micros(t);
-        timings.total_us = micros(start);
+        timings.add(Stage::Regions, micros(t.elapsed()));
+        let total_us = micros(start.elapsed());
         Ok(FrameDetection {
             pose,
             projection,
@@ -499,6 +484,7 @@ impl FrameDetector {
             second_pass,
             regions,
             timings,
+            total_us,
         })
     }
 }

@@ -23,9 +23,8 @@ mod test_support;
 pub use distance::{Descriptor, Kernel};
 pub use error::DetectError;
 pub use features::{FrameFeatures, Keypoint};
-pub use frame::{
-    detect_frame, FirstPassPlan, FrameConfig, FrameDetection, FrameDetector, StageTimings,
-};
+pub use frame::{detect_frame, FirstPassPlan, FrameConfig, FrameDetection, FrameDetector};
+pub use mapdelta_types::{Stage, StageTimes};
 pub use matching::{directed_match, Match, MatchConfig, MatchResult, UnmatchedReason};
 pub use parallax::{find_objects, ObjectRegion, ParallaxConfig, ParallaxResult, View};
 pub use projection::{PoseCovariance, PoseUncertainty, ProjectedPoint};

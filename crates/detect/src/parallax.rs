@@ -19,6 +19,7 @@
 //! neighbouring frames (the pipeline uses the previous and the next processed frame).
 
 use mapdelta_geom::camera::Camera;
+use mapdelta_types::PixelBox;
 use nalgebra::{Matrix3, Vector2, Vector3};
 
 use crate::distance::{distance_sq, Descriptor};
@@ -613,16 +614,12 @@ pub fn find_objects(
     Ok(result)
 }
 
-/// Intersection over union of two boxes.
-pub fn box_iou(a: &[f32; 4], b: &[f32; 4]) -> f32 {
-    let ix = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
-    let iy = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
-    let inter = ix * iy;
-    let union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter;
-    if union > 0.0 {
-        inter / union
-    } else {
-        0.0
+/// Intersection over union of two `[x_min, y_min, x_max, y_max]` boxes ([`PixelBox::iou`]; 0
+/// when either is not finite or inverted).
+fn box_iou(a: &[f32; 4], b: &[f32; 4]) -> f64 {
+    match (PixelBox::from_f32(*a), PixelBox::from_f32(*b)) {
+        (Ok(a), Ok(b)) => a.iou(&b),
+        _ => 0.0,
     }
 }
 
@@ -631,7 +628,7 @@ fn merge_overlapping(mut objects: Vec<ObjectRegion>, min_iou: f32) -> Vec<Object
         let mut pair = None;
         'outer: for i in 0..objects.len() {
             for j in (i + 1)..objects.len() {
-                if box_iou(&objects[i].bbox_px, &objects[j].bbox_px) > min_iou {
+                if box_iou(&objects[i].bbox_px, &objects[j].bbox_px) > f64::from(min_iou) {
                     pair = Some((i, j));
                     break 'outer;
                 }

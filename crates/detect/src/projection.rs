@@ -18,6 +18,7 @@ use mapdelta_map::{Frustum, Map};
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Rotation3, Vector2, Vector3};
 
 use crate::error::DetectError;
+pub use mapdelta_types::PoseUncertainty;
 use crate::refine::CamFromWorld;
 
 /// A map point as the frame should see it.
@@ -32,23 +33,6 @@ pub struct ProjectedPoint {
     /// Search radius around `pixel_px`, pixels. NaN when no radius was computed (outside the
     /// windows of [`project_map_in_windows`]): matching then never pairs the point.
     pub radius_px: f32,
-}
-
-/// Pose uncertainty as a navigation system reports it (CDGNSS + attitude filter).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PoseUncertainty {
-    /// 1-σ of the camera centre per ENU axis, metres.
-    pub sigma_position_enu_m: [f64; 3],
-    /// 1-σ of the attitude per axis (isotropic), radians.
-    pub sigma_attitude_rad: f64,
-}
-
-impl PoseUncertainty {
-    /// The fixture's CDGNSS-like error: 2 cm per ENU axis, 0.2° per axis.
-    pub const CDGNSS: PoseUncertainty = PoseUncertainty {
-        sigma_position_enu_m: [0.02, 0.02, 0.02],
-        sigma_attitude_rad: 0.2 * std::f64::consts::PI / 180.0,
-    };
 }
 
 /// Full 6x6 covariance of a pose perturbation `ξ = (δt, ω)` in the camera frame:

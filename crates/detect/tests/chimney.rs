@@ -18,7 +18,7 @@ use mapdelta_detect::projection::{
 use mapdelta_detect::refine::{
     perturb_left, refine_pose, CamFromWorld, Correspondence, RefineConfig,
 };
-use mapdelta_detect::{FrameFeatures, Keypoint, MatchResult, ProjectedPoint};
+use mapdelta_detect::{FrameFeatures, Keypoint, MatchResult, ProjectedPoint, Stage};
 use mapdelta_geom::camera::{Camera, CameraModel};
 use mapdelta_geom::geodesy::Geodetic;
 use mapdelta_map::{encode_map_to_bytes, AlignedBytes, Map, WriteOptions};
@@ -385,7 +385,8 @@ fn detect_frame_chain_on_an_unchanged_view() {
         s.correct,
         s.expected
     );
-    assert!(det.timings.total_us >= det.timings.projection_us + det.timings.matching_us);
+    let stage_us = |s: Stage| det.timings.get(s).expect("stage timed");
+    assert!(det.total_us >= stage_us(Stage::Project) + stage_us(Stage::Match));
     // Fallback: a subsampled first pass whose refinement is rejected must still match every
     // feature (the first pass is repeated with all of them, from the reported pose).
     let strict = mapdelta_detect::FrameConfig {

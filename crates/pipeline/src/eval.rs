@@ -11,6 +11,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use mapdelta_types::PixelBox;
 use serde::{Deserialize, Serialize};
 
 use crate::sink::DetectionRecord;
@@ -85,18 +86,12 @@ impl GroundTruth {
     }
 }
 
-/// Intersection over union of two `[x_min, y_min, x_max, y_max]` boxes (0 when either is
-/// empty or not finite).
+/// Intersection over union of two `[x_min, y_min, x_max, y_max]` boxes ([`PixelBox::iou`]; 0
+/// when either is empty, not finite or inverted).
 pub fn iou(a: [f64; 4], b: [f64; 4]) -> f64 {
-    let area = |r: [f64; 4]| (r[2] - r[0]).max(0.0) * (r[3] - r[1]).max(0.0);
-    let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
-    let ih = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
-    let inter = iw * ih;
-    let union = area(a) + area(b) - inter;
-    if union > 0.0 && inter.is_finite() && union.is_finite() {
-        inter / union
-    } else {
-        0.0
+    match (PixelBox::from_array(a), PixelBox::from_array(b)) {
+        (Ok(a), Ok(b)) => a.iou(&b),
+        _ => 0.0,
     }
 }
 

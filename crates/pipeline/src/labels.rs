@@ -156,13 +156,12 @@ impl Labeller {
         let mut crop_region = Vec::with_capacity(regions.len());
         for (i, r) in regions.iter().enumerate() {
             let b = r.bbox_px;
-            let region = PixelBox {
-                x_min_px: f64::from(b[0]),
-                y_min_px: f64::from(b[1]),
-                x_max_px: f64::from(b[2]),
-                y_max_px: f64::from(b[3]),
-            };
-            match self.classifier.prepare_region(rgb, region) {
+            let prepared = PixelBox::from_f32(b)
+                .map_err(|e| e.to_string())
+                .and_then(|region| {
+                    (self.classifier.prepare_region(rgb, region)).map_err(|e| e.to_string())
+                });
+            match prepared {
                 Ok(c) => {
                     crops.push(c);
                     crop_region.push(i);

@@ -5,8 +5,7 @@
 
 use image::RgbImage;
 use mapdelta_detect::{
-    CamFromWorld, FrameConfig, FrameDetection, FrameDetector, FrameFeatures, Keypoint,
-    PoseUncertainty,
+    CamFromWorld, FrameConfig, FrameDetection, FrameDetector, FrameFeatures, PoseUncertainty,
 };
 use mapdelta_geom::camera::Camera;
 use mapdelta_map::Map;
@@ -80,19 +79,11 @@ pub fn extract_features(
     Ok(features_from_sift(f))
 }
 
-/// Converts SIFT output (same pixel convention: origin at the top-left corner).
+/// Converts SIFT output (the shared `Keypoint` and `Descriptor` types; the responses are
+/// dropped).
 pub fn features_from_sift(f: mapdelta_sift::Features) -> FrameFeatures {
     FrameFeatures {
-        keypoints: f
-            .keypoints
-            .iter()
-            .map(|k| Keypoint {
-                x_px: k.x_px,
-                y_px: k.y_px,
-                scale_px: k.scale_px,
-                orientation_rad: k.orientation_rad,
-            })
-            .collect(),
+        keypoints: f.keypoints,
         descriptors: f.descriptors,
     }
 }
@@ -169,16 +160,7 @@ pub fn detect(
             &det.frame,
         )
         .map_err(|e| FrameDrop::new(DropReason::Detect, e.to_string()))?;
-    let t = &d.timings;
-    times.add(Stage::Project, t.projection_us);
-    times.add(Stage::Match, t.matching_us);
-    if d.refinement.is_some() {
-        times.add(Stage::Refine, t.refinement_us);
-    }
-    if d.second_pass {
-        times.add(Stage::SecondPass, t.second_pass_us);
-    }
-    times.add(Stage::Regions, t.regions_us);
+    times.add_all(&d.timings);
     Ok(d)
 }
 

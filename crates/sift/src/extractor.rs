@@ -8,20 +8,7 @@ use crate::octave::{
 use crate::options::MAX_SIDE;
 use crate::simd::Isa;
 use crate::{FeatureCap, SiftError, SiftOptions};
-
-/// A keypoint in COLMAP's convention: pixel coordinates with the origin at the top-left image
-/// corner (centre of the first pixel at (0.5, 0.5)).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Keypoint {
-    /// Column, pixels.
-    pub x_px: f32,
-    /// Row, pixels.
-    pub y_px: f32,
-    /// Scale (SIFT sigma), pixels.
-    pub scale_px: f32,
-    /// Orientation, radians (angle of the dominant gradient, y axis down).
-    pub orientation_rad: f32,
-}
+use mapdelta_types::{Descriptor, Keypoint};
 
 /// Extracted features, index-aligned: `descriptors[i]` and `responses[i]` belong to
 /// `keypoints[i]`. Order: by octave and DoG level (finest first), then scan order, orientations
@@ -31,7 +18,7 @@ pub struct Features {
     /// Keypoints.
     pub keypoints: Vec<Keypoint>,
     /// Descriptors: 128 bytes each, COLMAP's layout and scaling (Lowe's bin order).
-    pub descriptors: Vec<[u8; 128]>,
+    pub descriptors: Vec<Descriptor>,
     /// |DoG| response at the refined extremum (pixel values in [0, 1]).
     pub responses: Vec<f32>,
 }

@@ -31,8 +31,9 @@ mod simd;
 pub mod text;
 
 pub use error::SiftError;
-pub use extractor::{Extractor, Features, Keypoint};
+pub use extractor::{Extractor, Features};
 pub use image::{grey_from_rgb_pixel, GreyImage};
+pub use mapdelta_types::{Descriptor, Keypoint};
 pub use options::{
     FeatureCap, Normalization, Roi, SiftOptions, ONBOARD_MAX_NUM_FEATURES, ONBOARD_NUM_THREADS,
 };

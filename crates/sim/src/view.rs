@@ -8,6 +8,7 @@ use mapdelta_detect::refine::CamFromWorld;
 use mapdelta_detect::regions::{candidate_regions, ChangeRegion};
 use mapdelta_detect::PoseUncertainty;
 use mapdelta_geom::camera::Camera;
+use mapdelta_types::PixelBox;
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 
 use crate::rng::SimRng;
@@ -407,18 +408,12 @@ pub fn score(frames: &[SimFrame], iou_threshold: f64) -> Metrics {
     m
 }
 
-/// Intersection over union of `[x_min, y_min, x_max, y_max]` boxes.
+/// Intersection over union of `[x_min, y_min, x_max, y_max]` boxes ([`PixelBox::iou`]; 0 when
+/// either is not finite or inverted).
 pub fn iou(a: &[f32; 4], b: &[f64; 4]) -> f64 {
-    let a = a.map(f64::from);
-    let iw = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
-    let ih = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
-    let inter = iw * ih;
-    let area = |x: &[f64; 4]| (x[2] - x[0]).max(0.0) * (x[3] - x[1]).max(0.0);
-    let union = area(&a) + area(b) - inter;
-    if union > 0.0 {
-        inter / union
-    } else {
-        0.0
+    match (PixelBox::from_f32(*a), PixelBox::from_array(*b)) {
+        (Ok(a), Ok(b)) => a.iou(&b),
+        _ => 0.0,
     }
 }
 
