@@ -1,4 +1,4 @@
-//! Benchmark driver for `scripts/bench_classify.py` (tract side of the tract-vs-onnxruntime
+//! Benchmark driver for `scripts/bench/bench_classify.py` (tract side of the tract-vs-onnxruntime
 //! comparison). Build with `cargo bench --no-run -p mapdelta-classify --bench bench_classify`.
 //!
 //! * `bench_classify serve` loads every variant, prints one JSON line `{"ready": ...}` with load

@@ -1,5 +1,5 @@
 //! Integration tests of mapdelta-classify against the committed model, the scikit-image photos
-//! and the onnxruntime / Pillow references made by `scripts/classify_make_fixtures.py`.
+//! and the onnxruntime / Pillow references made by `scripts/vectors/classify_make_fixtures.py`.
 
 use std::path::{Path, PathBuf};
 

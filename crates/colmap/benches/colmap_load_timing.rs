@@ -4,7 +4,7 @@
 //! --bench colmap_load_timing`)
 //! where `MAP_DIR` holds `sparse/`, `sparse_txt/` and `database.db` (the chimney fixture
 //! layout). Prints one JSON object per line: `{"step": .., "best_s": .., "items": ..}`, the
-//! best of `REPEATS` (default 5) runs. `scripts/gen_colmap_bench.py` runs it side by side with
+//! best of `REPEATS` (default 5) runs. `scripts/bench/gen_colmap_bench.py` runs it side by side with
 //! a Python peer.
 
 use std::path::PathBuf;

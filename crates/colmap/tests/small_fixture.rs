@@ -1,5 +1,5 @@
 //! The bundled small fixture `tests/fixtures/colmap/chimney-small` (made by
-//! `scripts/gen_colmap_small_fixture.py`): loads on its own, and is an exact subset of the
+//! `scripts/vectors/gen_colmap_small_fixture.py`): loads on its own, and is an exact subset of the
 //! real chimney model.
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 

@@ -1,4 +1,4 @@
-//! Bench binary for `scripts/bench_dbscan.py`: reads points (little-endian f32 x, y pairs) from a
+//! Bench binary for `scripts/bench/bench_dbscan.py`: reads points (little-endian f32 x, y pairs) from a
 //! file, clusters them `--reps` times, prints the median and minimum wall time per run and writes
 //! the labels (little-endian i32) next to the input for the script to compare with scikit-learn.
 //!

@@ -1,4 +1,4 @@
-//! Label-identity with scikit-learn: vectors written by `scripts/dbscan_gen_vectors.py`, and a
+//! Label-identity with scikit-learn: vectors written by `scripts/vectors/dbscan_gen_vectors.py`, and a
 //! property test against the literal transcription of scikit-learn's algorithm.
 
 use mapdelta_dbscan::{dbscan, dbscan_reference, Clustering, Dbscan, DbscanParams};

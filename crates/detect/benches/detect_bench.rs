@@ -1,4 +1,4 @@
-//! Detection-core benchmark (run by `scripts/bench_detect.py`, which adds the OpenCV FLANN
+//! Detection-core benchmark (run by `scripts/bench/bench_detect.py`, which adds the OpenCV FLANN
 //! side on the same data).
 //!
 //! `cargo bench -p mapdelta-detect --bench detect_bench -- OUT_DIR [REPS [SCENARIO]]` (SCENARIO:

@@ -1,5 +1,5 @@
 //! mapdelta-geom against vectors from independent implementations (pymap3d, OpenCV), generated
-//! by `scripts/gen_geom_vectors.py` into `tests/data/`.
+//! by `scripts/vectors/gen_geom_vectors.py` into `tests/data/`.
 
 use mapdelta_geom::camera::{Camera, CameraModel};
 use mapdelta_geom::geodesy::{ecef_from_geodetic, geodetic_from_ecef, Geodetic, LocalTangentFrame};

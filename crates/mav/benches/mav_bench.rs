@@ -1,5 +1,5 @@
 //! Throughput of the `.tlog` reader, the full ingest and the frame pairing on a `.tlog`
-//! (used by scripts/mav_bench.py, which runs pymavlink on the same file beside it).
+//! (used by scripts/bench/mav_bench.py, which runs pymavlink on the same file beside it).
 //!
 //! usage: mav_bench TLOG RIG_TOML FRAMES_CSV LAT,LON,H
 //! Prints one JSON line.

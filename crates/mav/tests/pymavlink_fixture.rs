@@ -1,4 +1,4 @@
-//! A `.tlog` written by pymavlink (scripts/mav_make_fixtures.py, committed under
+//! A `.tlog` written by pymavlink (scripts/vectors/mav_make_fixtures.py, committed under
 //! tests/fixtures/mav/): MAVLink v1 frames, a signed v2 frame, v2 extension fields, and the
 //! messages the chimney fixture lacks. Every record must decode to the values pymavlink packed.
 

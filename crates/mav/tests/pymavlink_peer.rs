@@ -1,8 +1,8 @@
 //! Real-peer tests with pymavlink (python3 + pymavlink are required: CI installs them from
-//! scripts/requirements-ci.txt; a missing interpreter or package FAILS these tests):
-//! * a PX4-like vehicle (scripts/mav_px4_sender.py) streams over UDP to our `udpin:` link, answers
+//! scripts/ci/requirements.txt; a missing interpreter or package FAILS these tests):
+//! * a PX4-like vehicle (scripts/peers/mav_px4_sender.py) streams over UDP to our `udpin:` link, answers
 //!   our TIMESYNC requests, and we pair its CAMERA_TRIGGERs with poses against the truth it wrote;
-//! * our `.tlog` writer's output is read back by pymavlink (scripts/mav_tlog_check.py).
+//! * our `.tlog` writer's output is read back by pymavlink (scripts/peers/mav_tlog_check.py).
 //!
 //! Every await is under a timeout.
 
@@ -21,8 +21,8 @@ use mapdelta_mav::tlog::{TlogReader, TlogReaderConfig, TlogWriter};
 use mavlink::{MavHeader, MavlinkVersion};
 use tokio::time::timeout;
 
-fn scripts_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts")
+fn peers_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/peers")
 }
 
 /// Fail (not skip) with a clear message when the peer is not installed.
@@ -34,7 +34,7 @@ fn require_pymavlink() {
         Ok(o) if o.status.success() => {}
         Ok(o) => panic!(
             "python3 is present but `import pymavlink, pymap3d, numpy` failed ({}): \
-             install the test peers with `pip install -r scripts/requirements-ci.txt`",
+             install the test peers with `pip install -r scripts/ci/requirements.txt`",
             String::from_utf8_lossy(&o.stderr).trim()
         ),
         Err(e) => {
@@ -74,7 +74,7 @@ async fn px4_like_udp_stream_is_ingested_and_triggers_pair_with_the_true_pose() 
     let run = tokio::spawn(link.run(Arc::clone(&state), Some(recorder), None, stop_rx));
 
     let child = tokio::process::Command::new("python3")
-        .arg(scripts_dir().join("mav_px4_sender.py"))
+        .arg(peers_dir().join("mav_px4_sender.py"))
         .args(["--target", &format!("127.0.0.1:{port}")])
         .arg("--rig")
         .arg(fixture_dir().join("rig.toml"))
@@ -224,7 +224,7 @@ async fn our_tlog_writer_output_is_read_back_by_pymavlink() {
     });
     std::fs::write(&expected_path, expected.to_string()).expect("write expected");
     let check = tokio::process::Command::new("python3")
-        .arg(scripts_dir().join("mav_tlog_check.py"))
+        .arg(peers_dir().join("mav_tlog_check.py"))
         .arg(&out_path)
         .arg(&expected_path)
         .kill_on_drop(true)

@@ -2,7 +2,7 @@
 //!
 //! * Exact check: `tests/fixtures/sift/map_0000_colmap_grey.png` is map_0000.jpg decoded the way
 //!   COLMAP decodes it (FreeImage/libjpeg fast IDCT, no fancy upsampling, Rec.709 grey; made by
-//!   `scripts/sift_decode_like_colmap.py`). From those pixels our extractor must reproduce
+//!   `scripts/vectors/sift_decode_like_colmap.py`). From those pixels our extractor must reproduce
 //!   COLMAP's keypoints and descriptors.
 //! * JPEG path: decoding the JPEG with the `image` crate changes pixels by a level or two; the
 //!   issue's agreement metrics must still meet their goals.

@@ -3,7 +3,7 @@
 //! `cargo run --release -p mapdelta-tools --bin sift_report -- [--grey-dir DIR] [--threads N]`
 //!
 //! `--grey-dir DIR` reads `DIR/<image>.pgm` (binary P5) instead of decoding the JPEG, e.g. a
-//! decode made like COLMAP's (see `scripts/sift_decode_like_colmap.py`).
+//! decode made like COLMAP's (see `scripts/vectors/sift_decode_like_colmap.py`).
 
 #[path = "../../../sift/tests/support/compare.rs"]
 mod compare;

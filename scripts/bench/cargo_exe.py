@@ -4,7 +4,7 @@
 The bench drivers are `[[bench]] harness = false` targets (`crates/<crate>/benches/`), whose
 executables cargo names `deps/<name>-<hash>`; this asks cargo for the path instead of guessing it.
 
-usage: python3 scripts/cargo_exe.py bench|bin PACKAGE TARGET
+usage: python3 scripts/bench/cargo_exe.py bench|bin PACKAGE TARGET
 Honours CARGO_TARGET_DIR like cargo itself.
 """
 import json
@@ -12,7 +12,7 @@ import os
 import subprocess
 import sys
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def cargo_exe(kind, package, target, env=None):

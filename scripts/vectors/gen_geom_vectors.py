@@ -8,8 +8,8 @@ Writes (small JSON files, committed):
                                                family, FULL_OPENCV rational, thin prism) and
                                                cv2.fisheye.projectPoints (fisheye family)
 
-Usage: python3 scripts/gen_geom_vectors.py   (from the repository root; deterministic, seed 20261214)
-Needs: numpy, pymap3d, opencv-python-headless (see scripts/requirements-ci.txt).
+Usage: python3 scripts/vectors/gen_geom_vectors.py   (from the repository root; deterministic, seed 20261214)
+Needs: numpy, pymap3d, opencv-python-headless (see scripts/ci/requirements.txt).
 
 Pixel convention: COLMAP's principal point already includes the half-pixel shift (first pixel
 centre = (0.5, 0.5)); OpenCV evaluates the same formula u = fx * x_d + cx, so the same cx, cy are
@@ -29,7 +29,7 @@ import numpy as np
 import pymap3d
 
 SEED = 20261214
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 OUT_DIR = os.path.join(ROOT, "crates", "geom", "tests", "data")
 
 # Chimney fixture origin (../shared/fixtures/chimney/geo_origin.json).
@@ -99,7 +99,7 @@ def geodesy_vectors(rng):
                               "h_ellipsoid_m": float(h2)},
             })
     return {
-        "generator": "scripts/gen_geom_vectors.py",
+        "generator": "scripts/vectors/gen_geom_vectors.py",
         "library": f"pymap3d {pymap3d.__version__}",
         "forward": cases,
         "inverse": inverse,
@@ -224,7 +224,7 @@ def camera_vectors(rng):
                     [ffx, ffy, fcx, fcy, k1, k2, p1, p2, k3, 0.0, sx1, sy1], pts, img, None,
                     "equidistant pre-map (numpy) + cv2.projectPoints thin-prism model"))
     return {
-        "generator": "scripts/gen_geom_vectors.py",
+        "generator": "scripts/vectors/gen_geom_vectors.py",
         "library": f"opencv {cv2.__version__}",
         "cases": out,
     }

@@ -27,7 +27,7 @@ import skimage
 import skimage.data
 from PIL import Image
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 OUT = ROOT / "tests" / "fixtures" / "classify"
 MODEL = ROOT / "models" / "mobilenet_v2_imagenet1k_v1.onnx"
 LABELS = ROOT / "models" / "imagenet1k_labels.txt"
@@ -112,7 +112,7 @@ def main() -> None:
                        for i in top]
         rec["logits"] = [round(float(v), 6) for v in lg]
     doc = {
-        "generator": "scripts/classify_make_fixtures.py",
+        "generator": "scripts/vectors/classify_make_fixtures.py",
         "model": MODEL.name,
         "model_sha256": hashlib.sha256(MODEL.read_bytes()).hexdigest(),
         "onnxruntime": ort.__version__,

@@ -5,7 +5,7 @@ Builds a long tlog by repeating the chimney `change` flight (records unchanged),
 the `mav_bench` bench target of mapdelta-mav on it and pymavlink's tlog reader
 (CRC-checked decode of every message), and prints both throughputs and the ratio.
 
-usage: CARGO_TARGET_DIR=... python3 scripts/mav_bench.py [REPEATS]
+usage: CARGO_TARGET_DIR=... python3 scripts/bench/mav_bench.py [REPEATS]
 """
 
 import json
@@ -20,7 +20,7 @@ from cargo_exe import cargo_exe
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 FIX = os.path.join(ROOT, "..", "shared", "fixtures", "chimney")
 FLIGHT = os.path.join(FIX, "flights", "change")
 

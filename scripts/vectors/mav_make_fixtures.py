@@ -8,7 +8,7 @@ CAMERA_IMAGE_CAPTURED, TIMESYNC, SYSTEM_TIME and CAMERA_TRIGGER. The JSON lists 
 the values the Rust decoder must produce (units converted here, independently), including the
 body->NED quaternion of the ATTITUDE Euler angles computed with numpy.
 
-usage: python3 scripts/mav_make_fixtures.py   (from the repository root)
+usage: python3 scripts/vectors/mav_make_fixtures.py   (from the repository root)
 """
 
 import io
@@ -21,7 +21,7 @@ os.environ.setdefault("MAVLINK20", "1")
 import numpy as np  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
-OUT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "tests", "fixtures", "mav")
+OUT_DIR = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "tests", "fixtures", "mav")
 T0_US = 1_717_254_600_000_000
 
 
@@ -88,7 +88,7 @@ def main():
     with open(os.path.join(OUT_DIR, "pymavlink_mixed.tlog"), "wb") as f:
         f.write(out)
     with open(os.path.join(OUT_DIR, "pymavlink_mixed.json"), "w") as f:
-        json.dump({"generator": "scripts/mav_make_fixtures.py (pymavlink)", "records": records}, f, indent=1)
+        json.dump({"generator": "scripts/vectors/mav_make_fixtures.py (pymavlink)", "records": records}, f, indent=1)
     print(f"{len(records)} records, {len(out)} bytes")
 
 

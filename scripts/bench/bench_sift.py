@@ -2,7 +2,7 @@
 """Side-by-side SIFT benchmark: mapdelta-sift (benches/bench_sift) vs OpenCV's SIFT, on the
 same grey images, 1 and 2 threads, 1280x720 and 3840x2160.
 
-usage: scripts/bench_sift.py [--reps N] [--bin PATH] [--rust-peer]
+usage: scripts/bench/bench_sift.py [--reps N] [--bin PATH] [--rust-peer]
   --bin defaults to the `bench_sift` bench target of mapdelta-sift, built here with
   `cargo bench --no-run -p mapdelta-sift --bench bench_sift` (bench = release profile).
   --rust-peer also builds and times the `sift-features` crate (scripts/peers/sift_features_peer,
@@ -22,7 +22,7 @@ import tempfile
 
 from cargo_exe import cargo_exe
 
-FRAME = pathlib.Path(__file__).resolve().parents[2] / "shared/fixtures/chimney/flights/change/frames/0000.jpg"
+FRAME = pathlib.Path(__file__).resolve().parents[3] / "shared/fixtures/chimney/flights/change/frames/0000.jpg"
 
 CV_CODE = r"""
 import cv2, json, resource, sys, time
@@ -89,7 +89,7 @@ def rust_peer(images, reps, rows) -> None:
     """--rust-peer: the `sift-features` crate (scripts/peers/sift_features_peer, its own cargo
     workspace, built here in release) on the same images, one thread (it has no thread option),
     next to our and OpenCV's single-thread rows of this run."""
-    manifest = pathlib.Path(__file__).resolve().parent / "peers" / "sift_features_peer" / "Cargo.toml"
+    manifest = pathlib.Path(__file__).resolve().parents[1] / "peers" / "sift_features_peer" / "Cargo.toml"
     peer_target = os.environ.get("PEER_TARGET_DIR", "/var/cache/mapdelta/target-peer")
     subprocess.check_call(["cargo", "build", "--release", "--locked", "--manifest-path", str(manifest)],
                           env={**os.environ, "CARGO_TARGET_DIR": peer_target})

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Directed search (mapdelta-detect) vs OpenCV FLANN on identical inputs, side by side.
 
-Usage: scripts/bench_detect.py [--out DIR] [--reps N] [--skip-rust]
+Usage: scripts/bench/bench_detect.py [--out DIR] [--reps N] [--skip-rust]
 
 1. Runs the Rust bench binary (`cargo bench -p mapdelta-detect --bench detect_bench`), which
    builds the scenarios, times the per-frame chain single-threaded and writes, per scenario,
@@ -35,7 +35,7 @@ def run_rust(out, reps):
     env.setdefault("CARGO_TARGET_DIR", "/var/cache/mapdelta/target-detect")
     cmd = ["cargo", "bench", "-p", "mapdelta-detect", "--bench", "detect_bench", "--", out, str(reps)]
     print("+", " ".join(cmd), file=sys.stderr)
-    subprocess.run(cmd, check=True, env=env, cwd=os.path.join(os.path.dirname(__file__), ".."))
+    subprocess.run(cmd, check=True, env=env, cwd=os.path.join(os.path.dirname(__file__), "..", ".."))
 
 
 def load(out, name):

@@ -16,7 +16,7 @@ descriptors rows of the selected images, byte for byte; matches stay empty.
 This is an independent reader/writer (struct + sqlite3), so the Rust test that loads the result
 and compares it with the full model checks both sides.
 
-Usage: python3 scripts/gen_colmap_small_fixture.py [--shared ../shared] [--out tests/fixtures/colmap/chimney-small]
+Usage: python3 scripts/vectors/gen_colmap_small_fixture.py [--shared ../shared] [--out tests/fixtures/colmap/chimney-small]
 """
 import argparse
 import os
@@ -108,7 +108,7 @@ def write_model(sparse, cameras, images, points):
 
 
 def main():
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     ap = argparse.ArgumentParser()
     ap.add_argument("--shared", default=os.path.join(root, "..", "shared"))
     ap.add_argument("--out", default=os.path.join(root, "tests", "fixtures", "colmap", "chimney-small"))

@@ -8,7 +8,7 @@ Ties at exactly eps are built from small integers / dyadic fractions whose squar
 exact in float64, so every neighbour algorithm of scikit-learn agrees on them; the script checks
 that kd_tree, ball_tree and brute give the same labels as the default ("auto") before writing.
 
-Usage: python3 scripts/dbscan_gen_vectors.py [OUT_DIR]
+Usage: python3 scripts/vectors/dbscan_gen_vectors.py [OUT_DIR]
 """
 import json
 import os
@@ -19,7 +19,7 @@ import sklearn
 from sklearn.cluster import DBSCAN
 
 OUT = sys.argv[1] if len(sys.argv) > 1 else os.path.join(
-    os.path.dirname(__file__), "..", "crates", "dbscan", "tests", "vectors")
+    os.path.dirname(__file__), "..", "..", "crates", "dbscan", "tests", "vectors")
 
 
 def f32(a):

@@ -5,7 +5,7 @@ For each case the same float32 points go to both; the script times scikit-learn'
 (algorithm="auto", n_jobs=1, median of REPS fits) and the Rust bench binary (median of REPS runs
 of a warmed-up runner, measured inside the binary), and checks that the labels are identical.
 
-Usage: python3 scripts/bench_dbscan.py [--reps N]
+Usage: python3 scripts/bench/bench_dbscan.py [--reps N]
 Needs CARGO_TARGET_DIR (default /work/targets/cluster); builds the `dbscan_bench` bench
 target (crates/dbscan/benches/) with the bench (= release) profile.
 """
@@ -20,7 +20,7 @@ from cargo_exe import cargo_exe
 import numpy as np
 from sklearn.cluster import DBSCAN
 
-ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..")
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..")
 
 
 def cases(rng):

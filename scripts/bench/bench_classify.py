@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """tract (mapdelta-classify) vs onnxruntime, side by side, interleaved rounds.
 
-Usage: python3 scripts/bench_classify.py [--rounds 3] [--runs 50] [--warmup 10] [VARIANT ...]
+Usage: python3 scripts/bench/bench_classify.py [--rounds 3] [--runs 50] [--warmup 10] [VARIANT ...]
 
 Builds the `bench_classify` bench target (crates/classify/benches/, bench = release profile)
 unless BENCH_CLASSIFY_BIN names a built one. The Rust side stays loaded in one process; each round runs
@@ -25,7 +25,7 @@ import numpy as np
 import onnxruntime as ort
 from PIL import Image
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 FIX = ROOT / "tests" / "fixtures" / "classify"
 MODEL = ROOT / "models" / "mobilenet_v2_imagenet1k_v1.onnx"
 INT8 = ROOT.parent / "shared" / "models" / "mobilenet_v2" / "mobilenet_v2_imagenet1k_v1_int8.onnx"

@@ -5,7 +5,7 @@ import pathlib
 import sys
 import tomllib
 
-ROOT = pathlib.Path(__file__).resolve().parent.parent
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 labels = (ROOT / "models" / "imagenet1k_labels.txt").read_text().splitlines()
 policy = tomllib.loads((ROOT / "config" / "map_update_policy.toml").read_text())
 seen = {}

@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Alternating A/B runs of two or more `detect_bench` binaries (synthetic50k only).
 
-Usage: scripts/ab_detect.py [--all] ROUNDS BIN [BIN ...]
+Usage: scripts/bench/ab_detect.py [--all] ROUNDS BIN [BIN ...]
 
 Each round runs every binary once (`BIN OUTDIR 7 synthetic`: 7 repetitions per stage, median
 thread-CPU time), in a fresh random order each round, so that a change in machine load hits all

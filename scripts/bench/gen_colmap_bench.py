@@ -6,7 +6,7 @@ point's track from database.db (each image blob read once). Prints a markdown ta
 docs/benchmarks.md. The Python peer is the struct reader of gen_colmap_small_fixture.py, a
 straightforward split()/float() TXT reader, and sqlite3 + numpy fancy indexing.
 
-Usage: python3 scripts/gen_colmap_bench.py [--map ../shared/fixtures/chimney/map] [--repeats 5]
+Usage: python3 scripts/bench/gen_colmap_bench.py [--map ../shared/fixtures/chimney/map] [--repeats 5]
        (builds and runs the `colmap_load_timing` bench target of mapdelta-colmap;
         set CARGO_TARGET_DIR as usual)
 """
@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "vectors"))
 from gen_colmap_small_fixture import read_model  # noqa: E402
 from cargo_exe import cargo_exe  # noqa: E402
 
@@ -79,7 +79,7 @@ def best(repeats, f):
 
 
 def main():
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     ap = argparse.ArgumentParser()
     ap.add_argument("--map", default=os.path.join(root, "..", "shared", "fixtures", "chimney", "map"))
     ap.add_argument("--repeats", type=int, default=5)
