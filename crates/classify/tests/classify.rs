@@ -345,7 +345,10 @@ fn documented_classifier_config_is_the_default() {
     assert_eq!(parsed, default_config());
     let err = ClassifierConfig::from_toml_str("bogus = 1\n", Path::new("."), Path::new("x.toml"))
         .expect_err("unknown");
-    assert!(matches!(err, ClassifyError::Config(ref e) if e.key == "bogus"), "{err}");
+    assert!(
+        matches!(err, ClassifyError::Config(ref e) if e.key == "bogus"),
+        "{err}"
+    );
 }
 
 fn policy() -> mapdelta_classify::CompiledPolicy {

@@ -288,7 +288,10 @@ mod tests {
     fn unknown_and_mistyped_keys_name_key_and_line() {
         let e = parse_outer("name = \"a\"\n[inner]\nratio = 0.5\nratoi = 2\n").expect_err("typo");
         assert_eq!(e.key, "inner.ratoi");
-        assert!(e.reason.contains("ratoi") && e.reason.contains("line 4"), "{e}");
+        assert!(
+            e.reason.contains("ratoi") && e.reason.contains("line 4"),
+            "{e}"
+        );
         let e = parse_outer("name = \"a\"\n[inner]\nratio = \"x\"\n").expect_err("type");
         assert_eq!(e.key, "inner.ratio");
         assert!(e.reason.contains("line 3"), "{e}");
@@ -304,7 +307,11 @@ mod tests {
         let e = load(Path::new("/nonexistent/x.toml"), check).expect_err("missing file");
         assert_eq!(e.path, Path::new("/nonexistent/x.toml"));
         assert!(e.key.is_empty());
-        assert!(e.to_string().starts_with("/nonexistent/x.toml: cannot read: "), "{e}");
+        assert!(
+            e.to_string()
+                .starts_with("/nonexistent/x.toml: cannot read: "),
+            "{e}"
+        );
     }
 
     #[derive(Debug, Deserialize, serde::Serialize, PartialEq)]

@@ -23,7 +23,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         })
         .collect();
     let params = DbscanParams {
-        eps_px: args[2].parse()?,
+        eps: args[2].parse()?,
         min_points: args[3].parse()?,
     };
     let reps: usize = args[4].parse()?;

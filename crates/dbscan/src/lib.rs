@@ -1,9 +1,10 @@
-//! Exact, deterministic, grid-accelerated DBSCAN over 2D points, label-identical to scikit-learn.
+//! Exact, deterministic, grid-accelerated DBSCAN over points of any fixed dimension (image
+//! pixels in 2D, world positions in 3D), label-identical to scikit-learn.
 //!
 //! Semantics (those of `sklearn.cluster.DBSCAN` with the euclidean metric):
 //! - the neighbourhood of a point is every point at euclidean distance `<= eps` (the point itself
-//!   included), tested as `dx*dx + dy*dy <= eps*eps` in `f64`, which is what scikit-learn's
-//!   kd-tree radius query computes for 2D float64 data;
+//!   included), tested as `dx*dx + dy*dy (+ dz*dz ...) <= eps*eps` in `f64`, summed in axis
+//!   order, which is what scikit-learn's kd-tree radius query computes for float64 data;
 //! - a point is *core* when its neighbourhood holds at least `min_points` points;
 //! - clusters are numbered 0, 1, ... in the order scikit-learn discovers them: it walks the points
 //!   in index order and, at each not-yet-labelled core point, expands a whole cluster before going
@@ -13,14 +14,15 @@
 //! - points in no cluster are noise, label [`NOISE`] (-1).
 //!
 //! Neighbour search uses a uniform grid with a cell side slightly larger than `eps` (so a
-//! neighbourhood always lies within the 3x3 cells around a point); the grid is dense (counting
+//! neighbourhood always lies within the 3^D cells around a point); the grid is dense (counting
 //! sort, O(n)) when the bounding box holds at most a few cells per point, otherwise the cells are
 //! sorted and looked up by binary search. For bounded point density the run time is O(n).
+//! Points are `[f32; D]` or `[f64; D]` ([`Point`]); `eps` is in their unit.
 //!
 //! ```
 //! use mapdelta_dbscan::{dbscan, DbscanParams, NOISE};
 //! let points = [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [10.0, 10.0]];
-//! let c = dbscan(&points, &DbscanParams { eps_px: 1.0, min_points: 2 }).unwrap();
+//! let c = dbscan(&points, &DbscanParams { eps: 1.0, min_points: 2 }).unwrap();
 //! assert_eq!(c.labels, vec![0, 0, 0, NOISE]);
 //! assert_eq!(c.num_clusters, 1);
 //! ```
@@ -43,11 +45,32 @@ const DENSE_CELLS_PER_POINT: usize = 4;
 /// Constant allowance of dense cells regardless of the point count.
 const DENSE_CELLS_BASE: usize = 4096;
 
+/// A point DBSCAN can cluster: `D` coordinates, read as `f64`.
+pub trait Point<const D: usize>: Copy {
+    /// The coordinates, exactly converted to `f64`.
+    fn coords(&self) -> [f64; D];
+}
+
+impl<const D: usize> Point<D> for [f32; D] {
+    #[inline]
+    fn coords(&self) -> [f64; D] {
+        self.map(f64::from)
+    }
+}
+
+impl<const D: usize> Point<D> for [f64; D] {
+    #[inline]
+    fn coords(&self) -> [f64; D] {
+        *self
+    }
+}
+
 /// DBSCAN parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DbscanParams {
-    /// Neighbourhood radius (inclusive), pixels. Must be finite and > 0.
-    pub eps_px: f64,
+    /// Neighbourhood radius (inclusive), in the points' unit (pixels for image points, metres
+    /// for world points). Must be finite and > 0.
+    pub eps: f64,
     /// Minimum neighbourhood size of a core point, the point itself included (scikit-learn's
     /// `min_samples`). Must be >= 1.
     pub min_points: usize,
@@ -56,11 +79,11 @@ pub struct DbscanParams {
 /// Errors of [`dbscan`] / [`Dbscan::run`].
 #[derive(Debug, Error, Clone, PartialEq)]
 pub enum DbscanError {
-    /// `eps_px` is not a finite positive number.
-    #[error("eps must be finite and > 0, got {eps_px}")]
+    /// `eps` is not a finite positive number.
+    #[error("eps must be finite and > 0, got {eps}")]
     InvalidEps {
         /// The rejected radius.
-        eps_px: f64,
+        eps: f64,
     },
     /// `min_points` is zero.
     #[error("min_points must be >= 1, got {min_points}")]
@@ -69,14 +92,12 @@ pub enum DbscanError {
         min_points: usize,
     },
     /// A coordinate is NaN or infinite.
-    #[error("point {index} has a non-finite coordinate ({x}, {y})")]
+    #[error("point {index} has a non-finite coordinate {coords:?}")]
     NonFinitePoint {
         /// Index of the point in the input.
         index: usize,
-        /// Its x coordinate.
-        x: f32,
-        /// Its y coordinate.
-        y: f32,
+        /// Its coordinates.
+        coords: Vec<f64>,
     },
     /// More points than u32 indices can address.
     #[error("{count} points: at most 2^32 - 2 are supported")]
@@ -84,13 +105,14 @@ pub enum DbscanError {
         /// The number of points given.
         count: usize,
     },
-    /// The points span more than 1e9 cells of side eps along an axis.
-    #[error("points span {extent} along an axis, more than 1e9 * eps ({eps_px})")]
+    /// The points span more than 1e9 cells of side eps along an axis, or more cells in all
+    /// than a 64-bit cell key can number.
+    #[error("points span {extent} along an axis, too many cells of side eps ({eps})")]
     ExtentTooLarge {
         /// The larger bounding-box side.
         extent: f64,
         /// The radius.
-        eps_px: f64,
+        eps: f64,
     },
 }
 
@@ -118,56 +140,77 @@ impl Clustering {
     }
 }
 
-/// Cell lookup of the grid: cells are numbered row-major (`cy * nx + cx`).
+/// Cell lookup of the grid: cells are numbered with axis 0 fastest
+/// (`c0 + n0 * (c1 + n1 * (c2 + ...))`).
 #[derive(Debug, Default)]
 enum CellIndex {
     /// No grid built yet.
     #[default]
     Empty,
-    /// `starts[c]..starts[c + 1]` is the range of sorted points in cell `c`; length nx*ny + 1.
+    /// `starts[c]..starts[c + 1]` is the range of sorted points in cell `c`; length cells + 1.
     Dense { starts: Vec<u32> },
     /// Occupied cells sorted by key, with the start of each in the sorted point order; a final
     /// sentinel start equals n.
     Sparse { keys: Vec<u64>, starts: Vec<u32> },
 }
 
-/// A reusable DBSCAN runner: keeps its scratch buffers between runs so a per-frame call does not
-/// allocate once warmed up. Deterministic: the result depends only on the input.
-#[derive(Debug, Default)]
-pub struct Dbscan {
-    /// Points sorted by cell, as f64 (x, y).
-    sorted_xy: Vec<[f64; 2]>,
+/// A reusable DBSCAN runner over `D`-dimensional points: keeps its scratch buffers between runs
+/// so a per-frame call does not allocate once warmed up. Deterministic: the result depends only
+/// on the input.
+#[derive(Debug)]
+pub struct Dbscan<const D: usize> {
+    /// Points sorted by cell, as f64.
+    sorted: Vec<[f64; D]>,
     /// Original index of each sorted point.
     sorted_index: Vec<u32>,
     /// Cell key of each input point.
     point_cell: Vec<u64>,
     /// Cell coordinates of each input point.
-    point_cxy: Vec<[u32; 2]>,
+    point_c: Vec<[u32; D]>,
     /// Neighbour count of each input point.
     counts: Vec<u32>,
     cells: CellIndex,
-    nx: u64,
-    ny: u64,
+    /// Cells along each axis.
+    dims: [u64; D],
+    /// Key stride of each axis (`dims[0] * ... * dims[axis - 1]`).
+    strides: [u64; D],
     stack: Vec<u32>,
     scratch_keys: Vec<(u64, u32)>,
 }
 
-impl Dbscan {
+impl<const D: usize> Default for Dbscan<D> {
+    fn default() -> Self {
+        Self {
+            sorted: Vec::new(),
+            sorted_index: Vec::new(),
+            point_cell: Vec::new(),
+            point_c: Vec::new(),
+            counts: Vec::new(),
+            cells: CellIndex::Empty,
+            dims: [1; D],
+            strides: [1; D],
+            stack: Vec::new(),
+            scratch_keys: Vec::new(),
+        }
+    }
+}
+
+impl<const D: usize> Dbscan<D> {
     /// A runner with empty scratch buffers.
     pub fn new() -> Self {
         Self::default()
     }
 
     /// Cluster `points` into `out` (its buffers are reused).
-    pub fn run(
+    pub fn run<P: Point<D>>(
         &mut self,
-        points: &[[f32; 2]],
+        points: &[P],
         params: &DbscanParams,
         out: &mut Clustering,
     ) -> Result<(), DbscanError> {
-        let eps = params.eps_px;
+        let eps = params.eps;
         if !(eps.is_finite() && eps > 0.0) {
-            return Err(DbscanError::InvalidEps { eps_px: eps });
+            return Err(DbscanError::InvalidEps { eps });
         }
         if params.min_points == 0 {
             return Err(DbscanError::InvalidMinPoints {
@@ -195,7 +238,7 @@ impl Dbscan {
         self.counts.resize(n, 0);
         for (i, point) in points.iter().enumerate() {
             let mut count = 0u32;
-            self.for_each_neighbour(i, to_f64(*point), eps_sq, |_| count += 1);
+            self.for_each_neighbour(i, point.coords(), eps_sq, |_| count += 1);
             self.counts[i] = count;
         }
         for (core, &count) in out.is_core.iter_mut().zip(&self.counts) {
@@ -219,7 +262,7 @@ impl Dbscan {
                 if !out.is_core[i] {
                     continue;
                 }
-                let p = to_f64(points[i]);
+                let p = points[i].coords();
                 let labels = &mut out.labels;
                 self.for_each_neighbour(i, p, eps_sq, |j| {
                     let j = j as usize;
@@ -237,47 +280,53 @@ impl Dbscan {
     }
 
     /// Assign cells, sort points by cell and build the cell index.
-    fn build_grid(&mut self, points: &[[f32; 2]], eps: f64) -> Result<(), DbscanError> {
+    fn build_grid<P: Point<D>>(&mut self, points: &[P], eps: f64) -> Result<(), DbscanError> {
         let n = points.len();
-        let (mut min_x, mut min_y) = (f64::INFINITY, f64::INFINITY);
-        let (mut max_x, mut max_y) = (f64::NEG_INFINITY, f64::NEG_INFINITY);
+        let mut lo = [f64::INFINITY; D];
+        let mut hi = [f64::NEG_INFINITY; D];
         for (index, p) in points.iter().enumerate() {
-            if !(p[0].is_finite() && p[1].is_finite()) {
+            let c = p.coords();
+            if !c.iter().all(|v| v.is_finite()) {
                 return Err(DbscanError::NonFinitePoint {
                     index,
-                    x: p[0],
-                    y: p[1],
+                    coords: c.to_vec(),
                 });
             }
-            let [x, y] = to_f64(*p);
-            min_x = min_x.min(x);
-            min_y = min_y.min(y);
-            max_x = max_x.max(x);
-            max_y = max_y.max(y);
+            for axis in 0..D {
+                lo[axis] = lo[axis].min(c[axis]);
+                hi[axis] = hi[axis].max(c[axis]);
+            }
         }
         let cell = eps * (1.0 + CELL_MARGIN);
-        let extent = (max_x - min_x).max(max_y - min_y);
+        let extent = (0..D).map(|a| hi[a] - lo[a]).fold(0.0, f64::max);
         if extent / cell > MAX_CELLS_PER_AXIS {
-            return Err(DbscanError::ExtentTooLarge {
-                extent,
-                eps_px: eps,
-            });
+            return Err(DbscanError::ExtentTooLarge { extent, eps });
         }
-        self.nx = ((max_x - min_x) / cell).floor() as u64 + 1;
-        self.ny = ((max_y - min_y) / cell).floor() as u64 + 1;
+        let mut num_cells = 1u64;
+        for axis in 0..D {
+            self.dims[axis] = ((hi[axis] - lo[axis]) / cell).floor() as u64 + 1;
+            self.strides[axis] = num_cells;
+            num_cells = num_cells
+                .checked_mul(self.dims[axis])
+                .ok_or(DbscanError::ExtentTooLarge { extent, eps })?;
+        }
         self.point_cell.clear();
-        self.point_cxy.clear();
+        self.point_c.clear();
         for p in points {
-            let [x, y] = to_f64(*p);
-            let cx = (((x - min_x) / cell).floor() as u64).min(self.nx - 1);
-            let cy = (((y - min_y) / cell).floor() as u64).min(self.ny - 1);
-            self.point_cxy.push([cx as u32, cy as u32]);
-            self.point_cell.push(cy * self.nx + cx);
+            let c = p.coords();
+            let mut cc = [0u32; D];
+            let mut key = 0u64;
+            for axis in 0..D {
+                let ca = (((c[axis] - lo[axis]) / cell).floor() as u64).min(self.dims[axis] - 1);
+                cc[axis] = ca as u32;
+                key += ca * self.strides[axis];
+            }
+            self.point_c.push(cc);
+            self.point_cell.push(key);
         }
-        let num_cells = self.nx.saturating_mul(self.ny);
         let dense_limit = (DENSE_CELLS_PER_POINT * n + DENSE_CELLS_BASE) as u64;
-        self.sorted_xy.clear();
-        self.sorted_xy.resize(n, [0.0; 2]);
+        self.sorted.clear();
+        self.sorted.resize(n, [0.0; D]);
         self.sorted_index.clear();
         self.sorted_index.resize(n, 0);
         if num_cells <= dense_limit {
@@ -298,7 +347,7 @@ impl Dbscan {
             for (i, &c) in self.point_cell.iter().enumerate() {
                 let slot = fill[c as usize] as usize;
                 fill[c as usize] += 1;
-                self.sorted_xy[slot] = to_f64(points[i]);
+                self.sorted[slot] = points[i].coords();
                 self.sorted_index[slot] = i as u32;
             }
             self.cells = CellIndex::Dense { starts };
@@ -318,7 +367,7 @@ impl Dbscan {
                     keys.push(c);
                     starts.push(slot as u32);
                 }
-                self.sorted_xy[slot] = to_f64(points[i as usize]);
+                self.sorted[slot] = points[i as usize].coords();
                 self.sorted_index[slot] = i;
             }
             starts.push(n as u32);
@@ -330,16 +379,23 @@ impl Dbscan {
     /// Call `f(j)` for every point `j` (original index) with squared distance <= `eps_sq` to
     /// point `i` at `p` (including `i` itself).
     #[inline]
-    fn for_each_neighbour(&self, i: usize, p: [f64; 2], eps_sq: f64, mut f: impl FnMut(u32)) {
-        let [cx, cy] = self.point_cxy[i];
-        let (cx, cy) = (u64::from(cx), u64::from(cy));
-        let x_lo = cx.saturating_sub(1);
-        let x_hi = (cx + 1).min(self.nx - 1);
-        let y_lo = cy.saturating_sub(1);
-        let y_hi = (cy + 1).min(self.ny - 1);
-        for row in y_lo..=y_hi {
-            let first = row * self.nx + x_lo;
-            let last = row * self.nx + x_hi;
+    fn for_each_neighbour(&self, i: usize, p: [f64; D], eps_sq: f64, mut f: impl FnMut(u32)) {
+        let c = self.point_c[i];
+        // Cells along axis 0 are contiguous keys: one key range per combination of the other
+        // axes' offsets (-1, 0, +1), 3^(D-1) ranges in all.
+        let x_lo = u64::from(c[0]).saturating_sub(1);
+        let x_hi = (u64::from(c[0]) + 1).min(self.dims[0] - 1);
+        let mut lo = [0u64; D];
+        let mut hi = [0u64; D];
+        for axis in 1..D {
+            lo[axis] = u64::from(c[axis]).saturating_sub(1);
+            hi[axis] = (u64::from(c[axis]) + 1).min(self.dims[axis] - 1);
+        }
+        let mut at = lo;
+        loop {
+            let base: u64 = (1..D).map(|a| at[a] * self.strides[a]).sum();
+            let first = base + x_lo;
+            let last = base + x_hi;
             let range = match &self.cells {
                 CellIndex::Empty => 0..0,
                 CellIndex::Dense { starts } => {
@@ -351,109 +407,133 @@ impl Dbscan {
                     starts[a] as usize..starts[b] as usize
                 }
             };
-            let xy = &self.sorted_xy[range.clone()];
+            let pts = &self.sorted[range.clone()];
             let idx = &self.sorted_index[range];
-            for (q, &j) in xy.iter().zip(idx) {
-                let dx = p[0] - q[0];
-                let dy = p[1] - q[1];
-                if dx * dx + dy * dy <= eps_sq {
+            for (q, &j) in pts.iter().zip(idx) {
+                let mut d_sq = 0.0;
+                for axis in 0..D {
+                    let d = p[axis] - q[axis];
+                    d_sq += d * d;
+                }
+                if d_sq <= eps_sq {
                     f(j);
                 }
             }
+            // Next combination of the axes 1.. (odometer order).
+            let mut axis = 1;
+            loop {
+                if axis >= D {
+                    return;
+                }
+                if at[axis] < hi[axis] {
+                    at[axis] += 1;
+                    break;
+                }
+                at[axis] = lo[axis];
+                axis += 1;
+            }
         }
     }
 }
 
-#[inline]
-fn to_f64(p: [f32; 2]) -> [f64; 2] {
-    [f64::from(p[0]), f64::from(p[1])]
-}
-
-/// Cluster `points` (pixels) with DBSCAN; see the crate docs for the exact semantics.
-pub fn dbscan(points: &[[f32; 2]], params: &DbscanParams) -> Result<Clustering, DbscanError> {
+/// Cluster `points` with DBSCAN; see the crate docs for the exact semantics.
+pub fn dbscan<P: Point<D>, const D: usize>(
+    points: &[P],
+    params: &DbscanParams,
+) -> Result<Clustering, DbscanError> {
     let mut out = Clustering::default();
-    Dbscan::new().run(points, params, &mut out)?;
+    Dbscan::<D>::new().run(points, params, &mut out)?;
     Ok(out)
 }
 
-/// O(n^2) reference: scikit-learn's algorithm transcribed literally (neighbourhood lists, then the
-/// stack expansion of `_dbscan_inner.pyx` labelling at pop time). For tests and benchmarks.
-pub fn dbscan_reference(
-    points: &[[f32; 2]],
-    params: &DbscanParams,
-) -> Result<Clustering, DbscanError> {
-    let eps = params.eps_px;
-    if !(eps.is_finite() && eps > 0.0) {
-        return Err(DbscanError::InvalidEps { eps_px: eps });
-    }
-    if params.min_points == 0 {
-        return Err(DbscanError::InvalidMinPoints {
-            min_points: params.min_points,
-        });
-    }
-    for (index, p) in points.iter().enumerate() {
-        if !(p[0].is_finite() && p[1].is_finite()) {
-            return Err(DbscanError::NonFinitePoint {
-                index,
-                x: p[0],
-                y: p[1],
+/// Reference implementations for tests and benchmarks; not part of the API.
+#[doc(hidden)]
+pub mod testing {
+    use super::{Clustering, DbscanError, DbscanParams, Point, NOISE};
+
+    /// O(n^2) reference: scikit-learn's algorithm transcribed literally (neighbourhood lists,
+    /// then the stack expansion of `_dbscan_inner.pyx` labelling at pop time).
+    pub fn dbscan_reference<P: Point<D>, const D: usize>(
+        points: &[P],
+        params: &DbscanParams,
+    ) -> Result<Clustering, DbscanError> {
+        let eps = params.eps;
+        if !(eps.is_finite() && eps > 0.0) {
+            return Err(DbscanError::InvalidEps { eps });
+        }
+        if params.min_points == 0 {
+            return Err(DbscanError::InvalidMinPoints {
+                min_points: params.min_points,
             });
         }
-    }
-    let eps_sq = eps * eps;
-    let n = points.len();
-    let neighbourhoods: Vec<Vec<usize>> = (0..n)
-        .map(|i| {
-            let p = to_f64(points[i]);
-            (0..n)
-                .filter(|&j| {
-                    let q = to_f64(points[j]);
-                    let (dx, dy) = (p[0] - q[0], p[1] - q[1]);
-                    dx * dx + dy * dy <= eps_sq
-                })
-                .collect()
-        })
-        .collect();
-    let is_core: Vec<bool> = neighbourhoods
-        .iter()
-        .map(|nb| nb.len() >= params.min_points)
-        .collect();
-    let mut labels = vec![NOISE; n];
-    let mut label = 0i32;
-    let mut stack = Vec::new();
-    for start in 0..n {
-        if labels[start] != NOISE || !is_core[start] {
-            continue;
+        let coords: Vec<[f64; D]> = points.iter().map(Point::coords).collect();
+        for (index, c) in coords.iter().enumerate() {
+            if !c.iter().all(|v| v.is_finite()) {
+                return Err(DbscanError::NonFinitePoint {
+                    index,
+                    coords: c.to_vec(),
+                });
+            }
         }
-        let mut i = start;
-        loop {
-            if labels[i] == NOISE {
-                labels[i] = label;
-                if is_core[i] {
-                    stack.extend(neighbourhoods[i].iter().filter(|&&v| labels[v] == NOISE));
+        let eps_sq = eps * eps;
+        let n = coords.len();
+        let neighbourhoods: Vec<Vec<usize>> = (0..n)
+            .map(|i| {
+                (0..n)
+                    .filter(|&j| {
+                        let d_sq: f64 = (0..D)
+                            .map(|a| {
+                                let d = coords[i][a] - coords[j][a];
+                                d * d
+                            })
+                            .fold(0.0, |acc, v| acc + v);
+                        d_sq <= eps_sq
+                    })
+                    .collect()
+            })
+            .collect();
+        let is_core: Vec<bool> = neighbourhoods
+            .iter()
+            .map(|nb| nb.len() >= params.min_points)
+            .collect();
+        let mut labels = vec![NOISE; n];
+        let mut label = 0i32;
+        let mut stack = Vec::new();
+        for start in 0..n {
+            if labels[start] != NOISE || !is_core[start] {
+                continue;
+            }
+            let mut i = start;
+            loop {
+                if labels[i] == NOISE {
+                    labels[i] = label;
+                    if is_core[i] {
+                        stack.extend(neighbourhoods[i].iter().filter(|&&v| labels[v] == NOISE));
+                    }
+                }
+                match stack.pop() {
+                    Some(v) => i = v,
+                    None => break,
                 }
             }
-            match stack.pop() {
-                Some(v) => i = v,
-                None => break,
-            }
+            label += 1;
         }
-        label += 1;
+        Ok(Clustering {
+            labels,
+            is_core,
+            num_clusters: label as usize,
+        })
     }
-    Ok(Clustering {
-        labels,
-        is_core,
-        num_clusters: label as usize,
-    })
 }
 
 #[cfg(test)]
 #[allow(clippy::unwrap_used)]
 mod tests {
+    use super::testing::dbscan_reference;
     use super::*;
 
-    fn params(eps_px: f64, min_points: usize) -> DbscanParams {
-        DbscanParams { eps_px, min_points }
+    fn params(eps: f64, min_points: usize) -> DbscanParams {
+        DbscanParams { eps, min_points }
     }
 
     #[test]
@@ -485,7 +565,7 @@ mod tests {
 
     #[test]
     fn empty_and_single() {
-        let c = dbscan(&[], &params(1.0, 1)).unwrap();
+        let c = dbscan::<[f32; 2], 2>(&[], &params(1.0, 1)).unwrap();
         assert_eq!(c.num_clusters, 0);
         assert!(c.labels.is_empty());
         let c = dbscan(&[[5.0, 5.0]], &params(1.0, 1)).unwrap();
@@ -552,5 +632,75 @@ mod tests {
         assert!(matches!(runner.cells, CellIndex::Sparse { .. }));
         assert_eq!(out, dbscan_reference(&pts, &p).unwrap());
         assert!(out.num_clusters >= 250);
+    }
+
+    /// Deterministic pseudo-random points in a cube of side `side`, in a few dense blobs and
+    /// uniform clutter.
+    fn blobs_3d(n: usize, side: f64, seed: u64) -> Vec<[f64; 3]> {
+        let mut s = seed;
+        let mut next = move || {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (s >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let centres: Vec<[f64; 3]> = (0..4)
+            .map(|_| [next() * side, next() * side, next() * side])
+            .collect();
+        (0..n)
+            .map(|i| {
+                if i % 3 == 0 {
+                    [next() * side, next() * side, next() * side]
+                } else {
+                    let c = centres[i % centres.len()];
+                    [
+                        c[0] + (next() - 0.5) * 0.6,
+                        c[1] + (next() - 0.5) * 0.6,
+                        c[2] + (next() - 0.5) * 0.6,
+                    ]
+                }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn three_dimensional_points_match_the_reference_on_both_grids() {
+        for (side, seed) in [(3.0, 1u64), (40.0, 2), (500.0, 3)] {
+            let pts = blobs_3d(600, side, seed);
+            for (eps, min_points) in [(0.2, 5), (0.35, 3), (1.0, 8)] {
+                let p = params(eps, min_points);
+                let mut runner = Dbscan::new();
+                let mut out = Clustering::default();
+                runner.run(&pts, &p, &mut out).unwrap();
+                assert_eq!(
+                    out,
+                    dbscan_reference(&pts, &p).unwrap(),
+                    "side {side} eps {eps}"
+                );
+            }
+        }
+        // The large cube holds more cells than the dense limit: the sorted lookup ran.
+        let mut runner = Dbscan::new();
+        let mut out = Clustering::default();
+        runner
+            .run(&blobs_3d(600, 500.0, 3), &params(0.2, 5), &mut out)
+            .unwrap();
+        assert!(matches!(runner.cells, CellIndex::Sparse { .. }));
+        assert!(out.num_clusters >= 1);
+    }
+
+    #[test]
+    fn three_dimensional_neighbours_across_every_axis() {
+        // A chain along the space diagonal: each step is within eps only in 3D distance.
+        let pts: Vec<[f64; 3]> = (0..10).map(|i| [i as f64 * 0.5; 3]).collect();
+        // Steps are sqrt(0.75) = 0.866 long, more than 0.5 along any axis.
+        assert_eq!(dbscan(&pts, &params(0.867, 2)).unwrap().num_clusters, 1);
+        let c = dbscan(&pts, &params(0.865, 2)).unwrap();
+        assert_eq!(c.labels, vec![NOISE; 10]);
+        let bad = [[0.0, 0.0, f64::NAN]];
+        assert!(matches!(
+            dbscan(&bad, &params(1.0, 1)),
+            Err(DbscanError::NonFinitePoint { index: 0, .. })
+        ));
     }
 }

@@ -1,7 +1,8 @@
 //! Label-identity with scikit-learn: vectors written by `scripts/vectors/dbscan_gen_vectors.py`, and a
 //! property test against the literal transcription of scikit-learn's algorithm.
 
-use mapdelta_dbscan::{dbscan, dbscan_reference, Clustering, Dbscan, DbscanParams};
+use mapdelta_dbscan::testing::dbscan_reference;
+use mapdelta_dbscan::{dbscan, Clustering, Dbscan, DbscanParams};
 use proptest::prelude::*;
 use serde::Deserialize;
 
@@ -60,7 +61,7 @@ fn labels_identical_to_sklearn() {
             })
             .collect();
         let params = DbscanParams {
-            eps_px: v.eps,
+            eps: v.eps,
             min_points: v.min_samples,
         };
         // Reused runner (scratch buffers from the previous vector) and a fresh one agree.
@@ -107,7 +108,7 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(200))]
     #[test]
     fn grid_matches_reference(points in point_strategy(), eps_q in 1u8..24, min_points in 1usize..8) {
-        let params = DbscanParams { eps_px: f64::from(eps_q) * 0.25, min_points };
+        let params = DbscanParams { eps: f64::from(eps_q) * 0.25, min_points };
         let fast = dbscan(&points, &params).expect("dbscan");
         let slow = dbscan_reference(&points, &params).expect("reference");
         prop_assert_eq!(fast, slow);

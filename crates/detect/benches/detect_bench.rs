@@ -28,16 +28,17 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use mapdelta_change::{change_regions, RegionConfig};
 use mapdelta_colmap::{read_model, Database, Reconstruction};
 use mapdelta_detect::distance::{best_two_with, distance_sq_with, Kernel};
 use mapdelta_detect::frame::{detect_frame, FirstPassPlan, FrameConfig, FrameDetector};
-use mapdelta_detect::matching::{directed_match, directed_match_reference, MatchConfig};
+use mapdelta_detect::matching::{directed_match, MatchConfig};
 use mapdelta_detect::projection::{
     project_map_in_windows, project_map_with_covariance, reproject, PoseCovariance,
     PoseUncertainty, ProjectedPoint, ProjectionConfig,
 };
 use mapdelta_detect::refine::{perturb_left, refine_pose, CamFromWorld, Correspondence};
-use mapdelta_detect::regions::change_regions;
+use mapdelta_detect::testing::directed_match_reference;
 use mapdelta_detect::{Descriptor, FrameFeatures, Keypoint, Stage};
 use mapdelta_geom::camera::{Camera, CameraModel};
 use mapdelta_geom::geodesy::Geodetic;
@@ -371,6 +372,9 @@ fn chimney(
 
 fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxError> {
     let cfg = FrameConfig::default();
+    // The chain as the pipeline runs it: detection, then the change regions (mapdelta-change).
+    let regions_cfg = RegionConfig::default();
+    let dims = (s.camera.width_px(), s.camera.height_px());
     let unc = PoseUncertainty::CDGNSS;
     // Warm-up and the result that is scored.
     let det = detect_frame(&s.map, &s.camera, &s.reported, &unc, &s.features, &cfg)?;
@@ -387,8 +391,18 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         t_match.push(stage_us(Stage::Match));
         t_refine.push(stage_us(Stage::Refine));
         t_second.push(stage_us(Stage::SecondPass));
-        t_regions.push(stage_us(Stage::Regions));
-        t_total.push(d.total_us as f64);
+        let t = Instant::now();
+        let regions = change_regions(
+            &s.features,
+            &d.projection.points,
+            &d.matches,
+            dims,
+            &regions_cfg,
+        )?;
+        std::hint::black_box(regions);
+        let regions_us = t.elapsed().as_secs_f64() * 1e6;
+        t_regions.push(regions_us);
+        t_total.push(d.total_us as f64 + regions_us);
     }
     // Stages alone, wall and thread-CPU time.
     let cov = PoseCovariance::from_uncertainty(&unc, &s.reported.rotation_matrix())?;
@@ -415,7 +429,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
             &proj.points,
             &first,
             (s.camera.width_px(), s.camera.height_px()),
-            &cfg.regions,
+            &regions_cfg,
         )?)
     })?;
     // The chain as the service runs it (one detector, its scratch space kept from frame to
@@ -533,7 +547,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
                             &proj2.points,
                             m,
                             (s.camera.width_px(), s.camera.height_px()),
-                            &cfg.regions,
+                            &regions_cfg,
                         )?))
                     }
                 }
@@ -592,7 +606,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
             &proj2.points,
             &second,
             (s.camera.width_px(), s.camera.height_px()),
-            &cfg.regions,
+            &regions_cfg,
         )?)
     })?;
     let stages = serde_json::json!({
@@ -663,7 +677,7 @@ fn run(s: &Scenario, out: &Path, reps: usize) -> Result<serde_json::Value, BoxEr
         "first_pass_matches": det.first_pass_matches,
         "pose_error_reported": [dc0, da0],
         "pose_error_final": [dc1, da1],
-        "regions": det.regions.len(),
+        "regions": change_regions(&s.features, &det.projection.points, &det.matches, dims, &regions_cfg)?.len(),
         "chain_stages_us": stages,
         "stage_us": {
             "projection": {"wall": proj_wall, "cpu": proj_cpu},

@@ -1,11 +1,11 @@
 //! Stable counting sort by small integer keys, shared by the matcher (features in cell order)
-//! and the region scores (items in row bands).
+//! and the region scores of `mapdelta-change` (items in row bands).
 
 /// Groups `items` (`(key, item)`) by key, keeping their order within a key: afterwards
 /// `out[starts[k] as usize..starts[k + 1] as usize]` are the items of key `k`, for
 /// `k < n_keys`; items with a key `>= n_keys` are left out. `items` is walked twice (count,
 /// then place); `fill` only initialises `out`'s slots. Both buffers are reused.
-pub(crate) fn bucket_sort_into<T: Copy>(
+pub fn bucket_sort_into<T: Copy>(
     n_keys: usize,
     items: impl Iterator<Item = (usize, T)> + Clone,
     fill: T,

@@ -1,5 +1,5 @@
 //! The whole per-frame chain: projection -> directed matching -> pose refinement -> second,
-//! tighter pass -> change regions, with per-stage timings.
+//! tighter pass, with per-stage timings.
 
 use std::time::Instant;
 
@@ -16,7 +16,6 @@ use crate::projection::{
     PoseUncertainty, ProjectedPoint, Projection, ProjectionConfig, ProjectionStats, RadiusMode,
 };
 use crate::refine::{refine_pose, CamFromWorld, Correspondence, RefineConfig, Refinement};
-use crate::regions::{change_regions, ChangeRegion, RegionConfig};
 
 /// Default of [`FrameConfig::first_pass_max_features`]. Refinement needs far fewer matches
 /// than a frame has (at least `RefineConfig::min_inliers`, 15): on the simulator trials (20
@@ -43,8 +42,6 @@ pub struct FrameConfig {
     /// The refined covariance `σ² (JᵀJ)⁻¹` is optimistic (map-point errors are correlated);
     /// it is multiplied by this before the second pass.
     pub second_pass_covariance_scale: f64,
-    /// Change regions.
-    pub regions: RegionConfig,
     /// At most this many features take part in the first, wide-radius pass, whose only job is
     /// to give refinement enough matches; every feature takes part in the second pass. 0 =
     /// all. They are an even spread of the features inside four windows, one around the
@@ -70,7 +67,6 @@ impl Default for FrameConfig {
                 keypoint_sigma_px: 1.0,
             },
             second_pass_covariance_scale: 4.0,
-            regions: RegionConfig::default(),
             first_pass_max_features: DEFAULT_FIRST_PASS_MAX_FEATURES,
         }
     }
@@ -86,7 +82,8 @@ impl FrameConfig {
             self.refine.validate()?;
         }
         self.second_pass_radius.validate()?;
-        if !(self.second_pass_covariance_scale.is_finite() && self.second_pass_covariance_scale > 0.0)
+        if !(self.second_pass_covariance_scale.is_finite()
+            && self.second_pass_covariance_scale > 0.0)
         {
             return Err(DetectError::InvalidConfig {
                 field: "FrameConfig::second_pass_covariance_scale",
@@ -94,7 +91,7 @@ impl FrameConfig {
                 reason: "must be finite and > 0",
             });
         }
-        self.regions.validate()
+        Ok(())
     }
 }
 
@@ -113,12 +110,10 @@ pub struct FrameDetection {
     pub refinement: Option<Refinement>,
     /// Whether the second pass ran (refinement accepted).
     pub second_pass: bool,
-    /// Change regions.
-    pub regions: Vec<ChangeRegion>,
     /// Wall-clock time of each stage that ran: [`Stage::Project`] (first projection, plus the
     /// fallback re-projection), [`Stage::Match`] (first pass, plus the fallback pass),
-    /// [`Stage::Refine`] (when enabled), [`Stage::SecondPass`] (projection + matching, when it
-    /// ran) and [`Stage::Regions`] (clustering and scoring).
+    /// [`Stage::Refine`] (when enabled) and [`Stage::SecondPass`] (projection + matching, when
+    /// it ran).
     pub timings: StageTimes,
     /// Wall-clock time of the whole chain, microseconds.
     pub total_us: u64,
@@ -332,7 +327,7 @@ impl FrameDetector {
     /// map's ENU frame) and `uncertainty` its 1-σ error. The first pass projects with radii
     /// from that uncertainty; if refinement is enabled and accepted (see [`refine_pose`]), a
     /// second pass projects from the refined pose with radii from its (scaled) covariance and
-    /// replaces the first. Regions are computed from the final pass.
+    /// replaces the first.
     pub fn detect<D: AsRef<[u8]>>(
         &mut self,
         map: &Map<D>,
@@ -465,15 +460,6 @@ impl FrameDetector {
             timings.add(Stage::Match, micros(t.elapsed()));
         }
 
-        let t = Instant::now();
-        let regions = change_regions(
-            features,
-            &projection.points,
-            &matches,
-            (camera.width_px(), camera.height_px()),
-            &cfg.regions,
-        )?;
-        timings.add(Stage::Regions, micros(t.elapsed()));
         let total_us = micros(start.elapsed());
         Ok(FrameDetection {
             pose,
@@ -482,7 +468,6 @@ impl FrameDetector {
             first_pass_matches,
             refinement,
             second_pass,
-            regions,
             timings,
             total_us,
         })
@@ -492,7 +477,7 @@ impl FrameDetector {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::kp;
+    use crate::testing::kp;
 
     fn inside(ws: &[[f64; 4]], k: &Keypoint) -> bool {
         let (x, y) = (f64::from(k.x_px), f64::from(k.y_px));

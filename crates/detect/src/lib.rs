@@ -1,24 +1,22 @@
-//! Change detection: project the map into a frame, directed-search matching, pose refinement,
-//! change regions.
+//! Which frame features the map explains: project the map into a frame, directed-search
+//! matching, pose refinement.
 //!
 //! Pipeline per frame (see `docs/detect.md`): [`projection`] turns the map and a reported pose
 //! with its uncertainty into [`ProjectedPoint`]s with search radii; [`matching::directed_match`]
 //! matches frame features only against the points whose search circle contains them;
-//! refinement re-estimates the pose from the matches and a second, tighter pass follows;
-//! [`regions`] clusters what stayed unmatched.
+//! refinement re-estimates the pose from the matches and a second, tighter pass follows
+//! ([`frame`] chains them). What stays unmatched is the input of `mapdelta-change`.
 
-mod bucket;
+pub mod bucket;
 pub mod distance;
 pub mod error;
 pub mod features;
 pub mod frame;
 pub mod matching;
-pub mod parallax;
 pub mod projection;
 pub mod refine;
-pub mod regions;
-#[cfg(test)]
-mod test_support;
+#[doc(hidden)]
+pub mod testing;
 
 pub use distance::{Descriptor, Kernel};
 pub use error::DetectError;
@@ -26,10 +24,8 @@ pub use features::{FrameFeatures, Keypoint};
 pub use frame::{detect_frame, FirstPassPlan, FrameConfig, FrameDetection, FrameDetector};
 pub use mapdelta_types::{Stage, StageTimes};
 pub use matching::{directed_match, Match, MatchConfig, MatchResult, UnmatchedReason};
-pub use parallax::{find_objects, ObjectRegion, ParallaxConfig, ParallaxResult, View};
 pub use projection::{PoseCovariance, PoseUncertainty, ProjectedPoint};
 pub use refine::{
     refine_pose, CamFromWorld, CameraProjection, Correspondence, RefineConfig, RefineOutcome,
     Refinement,
 };
-pub use regions::ChangeRegion;

@@ -851,7 +851,8 @@ pub fn directed_match(
 /// The straightforward implementation of [`directed_match`] (feature by feature, each feature
 /// gathering its candidates from the point grid, then [`best_two`]). Slower on large maps; kept
 /// as the reference the optimised [`Matcher`] is tested against (the results are identical,
-/// `MatchStats` included).
+/// `MatchStats` included). Not part of the API: reached through [`crate::testing`].
+#[doc(hidden)]
 pub fn directed_match_reference(
     projected: &[ProjectedPoint],
     map_descriptors: &[Descriptor],
@@ -1676,7 +1677,7 @@ unsafe fn gather_candidates_avx2(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::test_support::{kp, XorShift};
+    use crate::testing::{kp, XorShift};
 
     fn pp(map_index: u32, x: f32, y: f32, r: f32) -> ProjectedPoint {
         ProjectedPoint {

@@ -18,8 +18,8 @@ use mapdelta_map::{Frustum, Map};
 use nalgebra::{Matrix2, Matrix2x3, Matrix3, Matrix3x6, Matrix6, Rotation3, Vector2, Vector3};
 
 use crate::error::DetectError;
-pub use mapdelta_types::PoseUncertainty;
 use crate::refine::CamFromWorld;
+pub use mapdelta_types::PoseUncertainty;
 
 /// A map point as the frame should see it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -514,7 +514,10 @@ pub fn largest_eigenvalue_sym2(m: &Matrix2<f64>) -> f64 {
 /// How the search radius of a projected point is chosen.
 #[derive(Debug, Clone, Copy, PartialEq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
-#[cfg_attr(feature = "serde", serde(rename_all = "snake_case", deny_unknown_fields))]
+#[cfg_attr(
+    feature = "serde",
+    serde(rename_all = "snake_case", deny_unknown_fields)
+)]
 pub enum RadiusMode {
     /// The same radius for every point (the thesis' fixed small circle), pixels.
     Fixed {

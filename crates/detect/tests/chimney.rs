@@ -361,12 +361,22 @@ fn detect_frame_chain_on_an_unchanged_view() {
     .expect("detect");
     let r = det.refinement.as_ref().expect("refinement ran");
     let dc = (det.pose.center_in_a() - truth.center_in_a()).norm();
+    let regions_of = |det: &mapdelta_detect::FrameDetection| {
+        mapdelta_change::change_regions(
+            &features,
+            &det.projection.points,
+            &det.matches,
+            (fx.camera.width_px(), fx.camera.height_px()),
+            &mapdelta_change::RegionConfig::default(),
+        )
+        .expect("regions")
+    };
     eprintln!(
         "image {image_id}: first {} -> final {} matches, {:?}, centre error {dc:.4} m, {} regions, {:?}",
         det.first_pass_matches,
         det.matches.matches.len(),
         r.outcome,
-        det.regions.len(),
+        regions_of(&det).len(),
         det.timings
     );
     assert!(det.second_pass && r.accepted);
@@ -449,8 +459,8 @@ fn detect_frame_chain_on_an_unchanged_view() {
     )
     .expect("detect");
     let img = &fx.recon.images[&image_id];
-    let region_features: Vec<u32> = det
-        .regions
+    let regions = regions_of(&det);
+    let region_features: Vec<u32> = regions
         .iter()
         .flat_map(|r| r.feature_indices.iter().copied())
         .collect();
@@ -460,7 +470,7 @@ fn detect_frame_chain_on_an_unchanged_view() {
         .count();
     eprintln!(
         "full map: {} regions, {} features, {tracked} of them with a COLMAP track",
-        det.regions.len(),
+        regions.len(),
         region_features.len()
     );
     assert!(det.second_pass);

@@ -194,19 +194,6 @@ mod tests {
     }
 
     #[test]
-    fn zz_dump() {
-        #[derive(clap::Parser)]
-        struct W {
-            #[command(flatten)]
-            a: ExtractArgs,
-        }
-        use clap::Parser as _;
-        let w = W::parse_from(["x", "img.jpg"]);
-        let out = std::env::var("ZZ_OUT").expect("ZZ_OUT");
-        std::fs::write(format!("{out}.features.txt"), format!("{:#?}", options(&w.a))).expect("w");
-    }
-
-    #[test]
     fn grid_and_paths() {
         assert_eq!(parse_grid("8x6"), Ok((8, 6)));
         assert!(parse_grid("8").is_err());

@@ -24,10 +24,10 @@
 
 use std::path::Path;
 
+use mapdelta_config::{ConfigFileError, InvalidKey};
 use mapdelta_geom::camera::{Camera, CameraModel};
 use mapdelta_geom::pose::{CameraMount, Pose, World};
 use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
-use mapdelta_config::{ConfigFileError, InvalidKey};
 use serde::Deserialize;
 
 use crate::buffer::VehiclePose;

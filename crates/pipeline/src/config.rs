@@ -1,18 +1,18 @@
 //! The pipeline configuration file (TOML, unknown keys rejected): the pipeline's own section
 //! (queues, the overload policy, pairing) and the libraries' own option structs, as they are:
 //! `[ingest]` is [`IngestConfig`], `[sift]` [`SiftOptions`] (missing keys from
-//! [`SiftOptions::onboard`]), `[detect]` [`FrameConfig`] (projection, matching, refinement,
-//! regions), `[change]` the multi-view test with its [`ParallaxConfig`], `[classify]` the
-//! classify stage. A field added to a library struct is a key of this file with no other edit.
+//! [`SiftOptions::onboard`]), `[detect]` [`FrameConfig`] (projection, matching, refinement),
+//! `[change]` the change tests: [`RegionConfig`] (single frame) and [`ParallaxConfig`]
+//! (multi-view), `[classify]` the classify stage. A field added to a library struct is a key of this file with no other edit.
 //!
 //! The commented default is `config/mapdelta.toml`; a test parses it. Errors are one
 //! [`ConfigFileError`] naming the file, the dotted key and the reason.
 
 use std::path::Path;
 
+use mapdelta_change::{ChangeError, ParallaxConfig, RegionConfig};
 pub use mapdelta_config::ConfigFileError;
 use mapdelta_config::InvalidKey;
-use mapdelta_detect::parallax::ParallaxConfig;
 use mapdelta_detect::{DetectError, FrameConfig};
 use mapdelta_mav::IngestConfig;
 use mapdelta_sift::{SiftError, SiftOptions};
@@ -65,9 +65,10 @@ impl Default for PipelineSection {
     }
 }
 
-/// The multi-view change test ([`ParallaxConfig`], `docs/change-score.md`): unmatched features
-/// triangulated against the previous and the next processed frame, objects where they lie in
-/// front of the map. When enabled, its objects are the frame's detections, and each frame's
+/// The change tests (`docs/change-score.md`): the single-frame regions ([`RegionConfig`]) and
+/// the multi-view test ([`ParallaxConfig`]): unmatched features triangulated against the
+/// previous and the next processed frame, objects where they lie in front of the map. When
+/// the multi-view test is enabled, its objects are the frame's detections, and each frame's
 /// result leaves the compute stage once the next frame has been processed (one frame of
 /// latency; the last frame of a run uses its previous frame only).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -77,7 +78,9 @@ pub struct ChangeSection {
     pub multi_view: bool,
     /// Frames further apart in exposure time are not neighbours, microseconds.
     pub max_neighbour_gap_us: u64,
-    /// The test's parameters.
+    /// The single-frame change regions (DBSCAN over the unmatched features, change score).
+    pub regions: RegionConfig,
+    /// The multi-view test's parameters.
     pub parallax: ParallaxConfig,
 }
 
@@ -86,6 +89,7 @@ impl Default for ChangeSection {
         Self {
             multi_view: true,
             max_neighbour_gap_us: 10_000_000,
+            regions: RegionConfig::default(),
             parallax: ParallaxConfig::default(),
         }
     }
@@ -102,10 +106,9 @@ pub struct PipelineConfig {
     /// SIFT; keys missing from `[sift]` take [`SiftOptions::onboard`]'s values.
     #[serde(deserialize_with = "onboard_sift")]
     pub sift: SiftOptions,
-    /// The per-frame detection chain: projection, matching, pose refinement and second pass,
-    /// change regions.
+    /// The per-frame detection chain: projection, matching, pose refinement and second pass.
     pub detect: FrameConfig,
-    /// Multi-view change test.
+    /// The change tests: single-frame regions and the multi-view test.
     pub change: ChangeSection,
     /// Classification and the map-update decision.
     pub classify: crate::labels::ClassifySection,
@@ -129,30 +132,45 @@ fn onboard_sift<'de, D: serde::Deserializer<'de>>(d: D) -> Result<SiftOptions, D
     mapdelta_config::deserialize_over(&SiftOptions::onboard(), d)
 }
 
-/// A detect validation error as a TOML key: `prefix` is the table of the validated struct
-/// (`detect`, `change.parallax`), `radius` the key of the radius rule being checked. The
-/// error's field (`MatchConfig::ratio`) names the sub-table (`detect.matching.ratio`).
-fn detect_key(prefix: &str, radius: &str, e: &DetectError) -> InvalidKey {
-    let key = match e {
-        DetectError::InvalidConfig { field, .. } => {
-            let owner = field.split("::").next().unwrap_or_default();
-            let name = field.rsplit("::").next().unwrap_or_default();
-            let table = match owner {
-                "ProjectionConfig" => "projection.",
-                "MatchConfig" => "matching.",
-                "RefineConfig" => "refine.",
-                "RegionConfig" => "regions.",
-                _ => "",
-            };
-            if owner == "RadiusMode" {
-                format!("{prefix}.{radius}")
-            } else {
-                format!("{prefix}.{table}{name}")
-            }
-        }
-        _ => prefix.to_string(),
+/// A validation error's `field` (`MatchConfig::ratio`) as a TOML key: `prefix` is the table
+/// of the validated struct (`detect`, `change.regions`), `radius` the key of the radius rule
+/// being checked. The owner names the sub-table (`detect.matching.ratio`).
+fn field_key(prefix: &str, radius: &str, field: Option<&str>) -> String {
+    let Some(field) = field else {
+        return prefix.to_string();
     };
-    InvalidKey::new(key, e.to_string())
+    let owner = field.split("::").next().unwrap_or_default();
+    let name = field.rsplit("::").next().unwrap_or_default();
+    let table = match owner {
+        "ProjectionConfig" => "projection.",
+        "MatchConfig" => "matching.",
+        "RefineConfig" => "refine.",
+        _ => "",
+    };
+    if owner == "RadiusMode" {
+        format!("{prefix}.{radius}")
+    } else {
+        format!("{prefix}.{table}{name}")
+    }
+}
+
+/// A detect validation error as a TOML key (see [`field_key`]).
+fn detect_key(prefix: &str, radius: &str, e: &DetectError) -> InvalidKey {
+    let field = match e {
+        DetectError::InvalidConfig { field, .. } => Some(*field),
+        _ => None,
+    };
+    InvalidKey::new(field_key(prefix, radius, field), e.to_string())
+}
+
+/// A change validation error as a TOML key under `prefix` (`change.regions`).
+fn change_key(prefix: &str, e: &ChangeError) -> InvalidKey {
+    let field = match e {
+        ChangeError::InvalidConfig { field, .. } => Some(*field),
+        ChangeError::Detect(DetectError::InvalidConfig { field, .. }) => Some(*field),
+        ChangeError::Detect(_) => None,
+    };
+    InvalidKey::new(field_key(prefix, "", field), e.to_string())
 }
 
 impl PipelineConfig {
@@ -205,9 +223,13 @@ impl PipelineConfig {
             .validate()
             .map_err(|e| detect_key("detect", "second_pass_radius", &e))?;
         self.change
+            .regions
+            .validate()
+            .map_err(|e| change_key("change.regions", &e))?;
+        self.change
             .parallax
             .validate()
-            .map_err(|e| detect_key("change.parallax", "", &e))?;
+            .map_err(|e| change_key("change.parallax", &e))?;
         Ok(())
     }
 }
@@ -257,8 +279,8 @@ mod tests {
             missing.is_empty(),
             "keys not in config/mapdelta.toml: {missing:?}"
         );
-        // Where the file departs from the built-in defaults it is deliberate (tuned on the
-        // fixture): list them so a change shows up in review.
+        // The file says every value it shows is the built-in default: hold it to that, so a
+        // default changed in a library cannot leave the shipped file stale.
         let reparsed: toml::Value = toml::Value::try_from(&cfg).expect("serialise");
         let mut differ = Vec::new();
         for k in &all {
@@ -271,7 +293,10 @@ mod tests {
                 differ.push(k.clone());
             }
         }
-        eprintln!("config/mapdelta.toml differs from the defaults in: {differ:?}");
+        assert!(
+            differ.is_empty(),
+            "config/mapdelta.toml differs from the built-in defaults in: {differ:?}"
+        );
     }
 
     #[test]

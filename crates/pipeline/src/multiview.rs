@@ -1,5 +1,5 @@
 //! The multi-view stage: each processed frame waits (one frame) for its successor, then its
-//! detections come from the multi-view test ([`mapdelta_detect::parallax`]) against the
+//! detections come from the multi-view test ([`mapdelta_change::parallax`]) against the
 //! previous and the next processed frame.
 //!
 //! Invariants: frames leave in the order they were processed; every frame pushed leaves
@@ -13,7 +13,7 @@
 use std::time::Instant;
 
 use image::RgbImage;
-use mapdelta_detect::parallax::{find_objects, View};
+use mapdelta_change::parallax::{find_objects, View};
 use mapdelta_detect::ProjectedPoint;
 
 use crate::counters::{micros, Stage};

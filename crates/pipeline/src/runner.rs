@@ -35,7 +35,9 @@ use tokio::time::Instant;
 use tracing::Instrument as _;
 
 use crate::config::{OverloadPolicy, PipelineConfig};
-use crate::counters::{micros, CounterSnapshot, Counters, DropReason, Stage, StageStats, StageTimes};
+use crate::counters::{
+    micros, CounterSnapshot, Counters, DropReason, Stage, StageStats, StageTimes,
+};
 use crate::finish::{Finisher, Reorder};
 use crate::labels::{LabelError, LabellerSetup};
 use crate::mailbox::{Mailbox, PutOutcome};
@@ -313,7 +315,14 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
     let (result_tx, result_rx) = mpsc::channel::<SinkItem>(p.result_queue);
 
     let max_wait = Duration::from_millis(p.max_pair_wait_ms);
-    let pair = pair_stage(frames, telemetry, parts.rig.clone(), max_wait, mailbox.clone(), stats.clone());
+    let pair = pair_stage(
+        frames,
+        telemetry,
+        parts.rig.clone(),
+        max_wait,
+        mailbox.clone(),
+        stats.clone(),
+    );
     let pair_task = tokio::spawn(pair);
     let worker_tasks: Vec<_> = workers
         .into_iter()
@@ -371,7 +380,9 @@ async fn pair_stage(
         match paired {
             Err(reject) => {
                 stats.counters.dropped(DropReason::from(&reject));
-                span.in_scope(|| tracing::debug!(reason = reject.reason(), %reject, "frame dropped: no pose"));
+                span.in_scope(
+                    || tracing::debug!(reason = reject.reason(), %reject, "frame dropped: no pose"),
+                );
             }
             Ok(paired) => {
                 stats.counters.paired();
@@ -395,8 +406,9 @@ async fn enqueue(mailbox: &Mailbox<Job>, job: Job, stats: &RunStats) {
         PutOutcome::Stored => {}
         PutOutcome::Displaced(old) => {
             stats.counters.dropped(DropReason::Overload);
-            old.span
-                .in_scope(|| tracing::debug!("frame dropped: overload (a newer frame replaced it)"));
+            old.span.in_scope(|| {
+                tracing::debug!("frame dropped: overload (a newer frame replaced it)")
+            });
         }
         PutOutcome::Closed(j) => {
             stats.counters.dropped(DropReason::Shutdown);
@@ -562,7 +574,10 @@ async fn sink_stage(
 
 /// Hands the frame's annotated image (if any) to the image sink, off the reactor; a failed
 /// write is logged and the frame kept.
-async fn write_image(images: &mut Option<Box<dyn ImageSink>>, frame: FrameWithImage) -> FrameResult {
+async fn write_image(
+    images: &mut Option<Box<dyn ImageSink>>,
+    frame: FrameWithImage,
+) -> FrameResult {
     let FrameWithImage { mut result, rgb } = frame;
     let Some(rgb) = rgb else {
         return result;
@@ -735,7 +750,13 @@ pub async fn replay_flight<D: AsRef<[u8]> + Send + Sync + 'static>(
     let ingest = replay_telemetry(messages, telemetry.clone(), stats.clone(), speed, pacing);
     let ingest_task = tokio::spawn(ingest.instrument(tracing::info_span!("mavlink_ingest")));
     let (frame_tx, frame_rx) = mpsc::channel::<Incoming>(parts.cfg.pipeline.frame_queue);
-    let source_task = tokio::spawn(replay_frames(frames, frame_tx, stats.clone(), speed, pacing));
+    let source_task = tokio::spawn(replay_frames(
+        frames,
+        frame_tx,
+        stats.clone(),
+        speed,
+        pacing,
+    ));
 
     let run = run_pipeline(frame_rx, telemetry.clone(), parts, sink, stats.clone()).await;
     source_task.await?;
@@ -881,8 +902,10 @@ mod tests {
             tel.ingest(m);
         }
         let (tel2, rig2, frame2) = (tel.clone(), rig.clone(), frame.clone());
-        let waiting =
-            tokio::spawn(async move { tel2.pair(frame2.seq, frame2.time, &rig2, Duration::from_secs(2)).await });
+        let waiting = tokio::spawn(async move {
+            tel2.pair(frame2.seq, frame2.time, &rig2, Duration::from_secs(2))
+                .await
+        });
         tokio::time::sleep(Duration::from_millis(100)).await;
         assert!(
             !waiting.is_finished(),
@@ -918,7 +941,12 @@ mod tests {
         };
         let p2 = tokio::time::timeout(
             Duration::from_secs(5),
-            tel.pair(by_trigger.seq, by_trigger.time, &rig, Duration::from_secs(1)),
+            tel.pair(
+                by_trigger.seq,
+                by_trigger.time,
+                &rig,
+                Duration::from_secs(1),
+            ),
         )
         .await
         .expect("no timeout")
@@ -944,7 +972,9 @@ mod tests {
         // After the stream ends, pairing does not wait.
         tel.finish();
         let start = Instant::now();
-        let r = tel.pair(late.seq, late.time, &rig, Duration::from_secs(3)).await;
+        let r = tel
+            .pair(late.seq, late.time, &rig, Duration::from_secs(3))
+            .await;
         assert!(r.is_err());
         assert_eq!(start.elapsed(), Duration::ZERO);
         // Unknown trigger.
@@ -953,7 +983,9 @@ mod tests {
             time: FrameTime::Trigger,
             data: FrameData::Encoded(Vec::new()),
         };
-        let r = tel.pair(unknown.seq, unknown.time, &rig, Duration::from_secs(1)).await;
+        let r = tel
+            .pair(unknown.seq, unknown.time, &rig, Duration::from_secs(1))
+            .await;
         assert_eq!(
             r.map(|p| p.seq).map_err(|e| DropReason::from(&e)),
             Err(DropReason::TriggerNotSeen)

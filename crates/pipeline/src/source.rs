@@ -440,7 +440,11 @@ mod tests {
             .encoded
             .expect_err("no such file");
         assert_eq!(err.path, missing);
-        assert!(err.to_string().starts_with(&format!("{}: ", missing.display())), "{err}");
+        assert!(
+            err.to_string()
+                .starts_with(&format!("{}: ", missing.display())),
+            "{err}"
+        );
     }
 
     fn write(dir: &Path, name: &str, text: &str) {

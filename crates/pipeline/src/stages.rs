@@ -1,9 +1,11 @@
 //! The per-frame compute stages as plain functions (no channels, no async), so each can be
 //! tested on small inputs: decode -> extract features -> detect (project + match, refine, a
-//! second pass, change regions: `mapdelta_detect::FrameDetector`) -> annotate (draw boxes).
+//! second pass: `mapdelta_detect::FrameDetector`; then the single-frame change regions:
+//! `mapdelta_change::change_regions`) -> annotate (draw boxes).
 //! None of them does I/O: the source reads the image's bytes, the sinks write.
 
 use image::RgbImage;
+use mapdelta_change::{change_regions, ChangeRegion, ParallaxConfig, RegionConfig};
 use mapdelta_detect::{
     CamFromWorld, FrameConfig, FrameDetection, FrameDetector, FrameFeatures, PoseUncertainty,
 };
@@ -107,9 +109,11 @@ pub struct Detector<D: AsRef<[u8]>> {
     pub camera: Camera,
     /// The per-frame chain's parameters.
     pub frame: FrameConfig,
+    /// The single-frame change regions' parameters.
+    pub regions: RegionConfig,
     /// The multi-view test's parameters (`None`: disabled, single-frame regions are the
     /// detections).
-    pub parallax: Option<mapdelta_detect::ParallaxConfig>,
+    pub parallax: Option<ParallaxConfig>,
     /// Frames further apart in exposure time are not multi-view neighbours, µs.
     pub max_neighbour_gap_us: u64,
 }
@@ -121,6 +125,7 @@ impl<D: AsRef<[u8]>> Detector<D> {
             map,
             camera,
             frame: cfg.detect.clone(),
+            regions: cfg.change.regions.clone(),
             parallax: cfg.change.multi_view.then(|| cfg.change.parallax.clone()),
             max_neighbour_gap_us: cfg.change.max_neighbour_gap_us,
         }
@@ -149,7 +154,7 @@ pub fn detect(
     uncertainty: &PoseUncertainty,
     features: &FrameFeatures,
     times: &mut StageTimes,
-) -> Result<FrameDetection, FrameDrop> {
+) -> Result<(FrameDetection, Vec<ChangeRegion>), FrameDrop> {
     let d = frame_detector
         .detect(
             &det.map,
@@ -161,7 +166,18 @@ pub fn detect(
         )
         .map_err(|e| FrameDrop::new(DropReason::Detect, e.to_string()))?;
     times.add_all(&d.timings);
-    Ok(d)
+    let regions = times
+        .time(Stage::Regions, || {
+            change_regions(
+                features,
+                &d.projection.points,
+                &d.matches,
+                (det.camera.width_px(), det.camera.height_px()),
+                &det.regions,
+            )
+        })
+        .map_err(|e| FrameDrop::new(DropReason::Detect, e.to_string()))?;
+    Ok((d, regions))
 }
 
 /// Draws each box (`[x_min, y_min, x_max, y_max]`, max exclusive) as a `thickness_px` wide

@@ -14,7 +14,7 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use mapdelta_detect::parallax::View;
+use mapdelta_change::{ChangeRegion, View};
 use mapdelta_detect::{FrameDetection, FrameDetector, PoseUncertainty};
 use mapdelta_mav::PairedFrame;
 use mapdelta_sift::{Extractor, SiftError, SiftOptions};
@@ -30,6 +30,9 @@ use crate::stages::{
 /// What a compute job produced: a finished frame (multi-view test off), or one that waits in
 /// the multi-view window for its successor.
 #[derive(Debug)]
+// One value per frame, moved once from the worker to the finish stage: the 232 bytes of a
+// finished frame cost nothing worth a second allocation.
+#[allow(clippy::large_enum_variant)]
 pub enum Computed {
     /// Single-frame regions are the detections.
     Done(FrameWithImage),
@@ -93,7 +96,7 @@ impl<D: AsRef<[u8]>> Worker<D> {
             sigma_position_enu_m: paired.camera.sigma_center_enu_m.into(),
             sigma_attitude_rad: paired.camera.sigma_attitude_rad,
         };
-        let outcome = detect(
+        let (outcome, regions) = detect(
             &mut self.frame_detector,
             det,
             &paired.camera.cam_from_world,
@@ -103,7 +106,7 @@ impl<D: AsRef<[u8]>> Worker<D> {
         )?;
         times.add(Stage::Compute, micros(start.elapsed()));
         let rgb = self.keep_rgb.then_some(decoded.rgb);
-        let result = frame_result(frame.seq, paired, features.len(), &outcome, times);
+        let result = frame_result(frame.seq, paired, features.len(), &outcome, &regions, times);
         if det.parallax.is_none() {
             return Ok(Computed::Done(FrameWithImage { result, rgb }));
         }
@@ -124,6 +127,7 @@ fn frame_result(
     paired: &PairedFrame,
     frame_features: usize,
     outcome: &FrameDetection,
+    regions: &[ChangeRegion],
     times: StageTimes,
 ) -> FrameResult {
     let center = outcome.pose.center_in_a();
@@ -147,8 +151,7 @@ fn frame_result(
             .map(|r| r.reprojection_rmse_px)
             .filter(|v| v.is_finite()),
         camera_center_enu_m: [center.x, center.y, center.z],
-        regions: outcome
-            .regions
+        regions: regions
             .iter()
             .map(|r| RegionOut::new(r.bbox_px, r.feature_count, r.score, r.density))
             .collect(),

@@ -6,7 +6,10 @@ use crate::SiftError;
 /// `SiftExtractionOptions::Normalization`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
-#[cfg_attr(feature = "serde", serde(rename_all = "snake_case", deny_unknown_fields))]
+#[cfg_attr(
+    feature = "serde",
+    serde(rename_all = "snake_case", deny_unknown_fields)
+)]
 pub enum Normalization {
     /// RootSIFT: `d <- sqrt(d / |d|_1)` (COLMAP's default).
     L1Root,
@@ -17,7 +20,10 @@ pub enum Normalization {
 /// Which features survive when more are detected than `max_num_features`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 #[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
-#[cfg_attr(feature = "serde", serde(rename_all = "snake_case", deny_unknown_fields))]
+#[cfg_attr(
+    feature = "serde",
+    serde(rename_all = "snake_case", deny_unknown_fields)
+)]
 pub enum FeatureCap {
     /// COLMAP's CPU rule: whole DoG levels are kept from the coarsest scale downwards until
     /// more than `max_num_features` keypoints (counted before orientation assignment) are

@@ -7,8 +7,9 @@
 //! share of them is deleted, random clutter features are added, and a new object - a sphere of
 //! feature points with their own descriptors - is inserted; it hides the map points behind it.
 //! The detector then sees the frame through the *reported* pose (true pose plus CDGNSS-like
-//! error) and runs the real chain: [`mapdelta_detect::projection::project_map`],
-//! [`mapdelta_detect::directed_match`] and [`mapdelta_detect::regions::candidate_regions`].
+//! error) and runs the real chain: [`mapdelta_detect::detect_frame`] (projection, matching,
+//! refinement, second pass), then [`mapdelta_change::change_regions`] over what it left
+//! unmatched.
 //! Every third frame is change-free (the same kind of view without the sphere).
 //!
 //! Trial noise, as shares of the map points in view (the counts over a 35,000-point
@@ -24,6 +25,7 @@ mod view;
 
 use std::path::PathBuf;
 
+use mapdelta_change::RegionConfig;
 use mapdelta_detect::frame::FrameConfig;
 use mapdelta_detect::projection::ProjectionConfig;
 use mapdelta_detect::PoseUncertainty;
@@ -65,6 +67,14 @@ pub enum SimError {
         seq: u32,
         /// The detector's error.
         source: mapdelta_detect::DetectError,
+    },
+    /// The change regions rejected their input.
+    #[error("frame {seq}: change regions failed: {source}")]
+    Change {
+        /// Frame sequence number.
+        seq: u32,
+        /// The change test's error.
+        source: mapdelta_change::ChangeError,
     },
     /// Writing an output file failed.
     #[error("{path}: {action}: {source}")]
@@ -185,8 +195,10 @@ pub struct SimConfig {
     pub pose_sigma_attitude_rad: f64,
     /// The uncertainty the detector assumes for the reported pose.
     pub uncertainty: PoseUncertainty,
-    /// The detector's per-frame chain (projection, matching, refinement, regions).
+    /// The detector's per-frame chain (projection, matching, refinement).
     pub detector: FrameConfig,
+    /// The change regions over what the chain left unmatched.
+    pub regions: RegionConfig,
     /// Minimum IoU of a true positive.
     pub iou_threshold: f64,
 }
@@ -232,6 +244,7 @@ impl SimConfig {
             pose_sigma_attitude_rad: 0.2f64.to_radians(),
             uncertainty: PoseUncertainty::CDGNSS,
             detector: default_detector_config(),
+            regions: RegionConfig::default(),
             iou_threshold: 0.5,
         })
     }

@@ -1,11 +1,11 @@
 //! Simulated views, the detection chain over them, and the scores.
 
+use mapdelta_change::regions::{candidate_regions, change_regions, ChangeRegion};
 use mapdelta_detect::features::{FrameFeatures, Keypoint};
 use mapdelta_detect::frame::detect_frame;
 use mapdelta_detect::matching::MatchResult;
 use mapdelta_detect::projection::{project_map, ProjectedPoint, ProjectionConfig, RadiusMode};
 use mapdelta_detect::refine::CamFromWorld;
-use mapdelta_detect::regions::{candidate_regions, ChangeRegion};
 use mapdelta_detect::PoseUncertainty;
 use mapdelta_geom::camera::Camera;
 use mapdelta_types::PixelBox;
@@ -66,7 +66,7 @@ pub struct SimFrame {
     /// IoU of each candidate with the object's box (0 without one).
     pub candidate_iou: Vec<f64>,
     /// The detections: accepted candidates, merged where they touch
-    /// ([`mapdelta_detect::regions::change_regions`]).
+    /// ([`mapdelta_change::regions::change_regions`]).
     pub detections: Vec<ChangeRegion>,
     /// IoU of each detection with the object's box (0 without one).
     pub detection_iou: Vec<f64>,
@@ -300,7 +300,7 @@ pub fn run_simulation(scene: &Scene, cfg: &SimConfig) -> Result<SimRun, SimError
         }
 
         // The detector: the whole per-frame chain (projection, matching, pose refinement,
-        // second pass, change regions).
+        // second pass), then the change regions over what it left unmatched.
         let det = detect_frame(
             &scene.map,
             camera,
@@ -317,12 +317,19 @@ pub fn run_simulation(scene: &Scene, cfg: &SimConfig) -> Result<SimRun, SimError
             &projected,
             &matches,
             (width, height),
-            &cfg.detector.regions,
+            &cfg.regions,
         )
-        .map_err(|source| SimError::Detect { seq, source })?;
+        .map_err(|source| SimError::Change { seq, source })?;
         let box_iou = |c: &ChangeRegion| gt_bbox_px.map_or(0.0, |g| iou(&c.bbox_px, &g));
         let candidate_iou = candidates.iter().map(box_iou).collect();
-        let detections = det.regions;
+        let detections = change_regions(
+            &features,
+            &projected,
+            &matches,
+            (width, height),
+            &cfg.regions,
+        )
+        .map_err(|source| SimError::Change { seq, source })?;
         let detection_iou = detections.iter().map(box_iou).collect();
         let pose_refined = det.refinement.as_ref().is_some_and(|r| r.accepted);
         frames.push(SimFrame {

@@ -6,7 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
-use mapdelta_detect::regions::candidate_regions;
+use mapdelta_change::regions::candidate_regions;
 use mapdelta_map::Map;
 use mapdelta_mav::tlog::TlogReaderConfig;
 use mapdelta_mav::{RigConfig, TelemetryState};
@@ -121,7 +121,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         println!("gt box {b:?}: features {n_in}, matched {matched_in}, projected points {proj_in}, unmatched reasons {reasons:?}");
     }
-    let mut rc = fc.regions.clone();
+    let regions = &cfg.change.regions;
+    let mut rc = regions.clone();
     rc.min_features = 0;
     rc.min_score = 0.0;
     let cands = candidate_regions(
@@ -137,7 +138,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         println!(
             "  cand {:?} n {:3} score {:.3} acc(default) {} iou {:.2} | exp_in {} seen_in {} front {} seen_rate {:.2} llr_occ {:.1} feat_in {} match_in {} match_rate {:.2} llr_match {:.1} expl {:.2}",
             c.bbox_px.map(|v| v.round() as i32), c.feature_count, c.score,
-            c.feature_count >= fc.regions.min_features && c.score >= fc.regions.min_score, best,
+            c.feature_count >= regions.min_features && c.score >= regions.min_score, best,
             c.components.expected_inner, c.components.seen_inner, c.components.in_front_inner, c.components.frame_seen_rate,
             c.components.llr_occlusion, c.components.features_inner, c.components.matched_inner, c.components.frame_match_rate,
             c.components.llr_match, c.components.explained_share,

@@ -40,16 +40,16 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 cfg.scene.sphere_points = v as usize;
             }
             if let Some(v) = env_f64("SIM_EPS") {
-                cfg.detector.regions.eps_px = v;
+                cfg.regions.eps_px = v;
             }
             if let Some(v) = env_f64("SIM_MINPTS") {
-                cfg.detector.regions.min_points = v as usize;
+                cfg.regions.min_points = v as usize;
             }
             if let Some(v) = env_f64("SIM_MINSCORE") {
-                cfg.detector.regions.min_score = v as f32;
+                cfg.regions.min_score = v as f32;
             }
             if let Some(v) = env_f64("SIM_MINFEAT") {
-                cfg.detector.regions.min_features = v as usize;
+                cfg.regions.min_features = v as usize;
             }
             if let Some(v) = env_f64("SIM_FIRST_PASS_MAX") {
                 cfg.detector.first_pass_max_features = v as usize;

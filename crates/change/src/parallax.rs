@@ -4,7 +4,7 @@
 //! fixture flights a quarter to a half of all features stay unmatched everywhere (grass, the
 //! chimney's repeated tiles seen from new angles), so their density says little. What a new
 //! object changes is the *geometry*: its features lie in front of the surface the map has
-//! there. With the refined poses of two frames (millimetre-level after [`crate::refine`]),
+//! there. With the refined poses of two frames (millimetre-level after [`mapdelta_detect::refine`]),
 //! each unmatched feature of the frame is searched along its epipolar line in a neighbouring
 //! frame (ratio test on descriptors), triangulated, and its depth compared with the depth of
 //! the map surface around its pixel (a low percentile of the depths of the map points
@@ -18,16 +18,17 @@
 //! `docs/change-score.md` describes the method and its parameters; the caller chooses the
 //! neighbouring frames (the pipeline uses the previous and the next processed frame).
 
+use mapdelta_dbscan::{dbscan, DbscanParams};
 use mapdelta_geom::camera::Camera;
 use mapdelta_types::PixelBox;
 use nalgebra::{Matrix3, Vector2, Vector3};
 
-use crate::distance::{distance_sq, Descriptor};
-use crate::error::DetectError;
-use crate::features::FrameFeatures;
-use crate::matching::MatchResult;
-use crate::projection::ProjectedPoint;
-use crate::refine::CamFromWorld;
+use crate::error::ChangeError;
+use mapdelta_detect::distance::{distance_sq, Descriptor};
+use mapdelta_detect::features::FrameFeatures;
+use mapdelta_detect::matching::MatchResult;
+use mapdelta_detect::projection::ProjectedPoint;
+use mapdelta_detect::refine::CamFromWorld;
 
 /// Parameters of the multi-view test.
 #[derive(Debug, Clone, PartialEq)]
@@ -100,9 +101,9 @@ impl Default for ParallaxConfig {
 
 impl ParallaxConfig {
     /// Checks every field's range.
-    pub fn validate(&self) -> Result<(), DetectError> {
+    pub fn validate(&self) -> Result<(), ChangeError> {
         let bad = |field: &'static str, value: String, reason: &'static str| {
-            Err(DetectError::InvalidConfig {
+            Err(ChangeError::InvalidConfig {
                 field,
                 value,
                 reason,
@@ -213,7 +214,7 @@ impl View {
         cam_from_world: CamFromWorld,
         features: &FrameFeatures,
         matches: &MatchResult,
-    ) -> Result<View, DetectError> {
+    ) -> Result<View, ChangeError> {
         features.validate()?;
         let mut matched = vec![false; features.len()];
         for m in &matches.matches {
@@ -438,7 +439,7 @@ pub fn find_objects(
     projected: &[ProjectedPoint],
     neighbours: &[&View],
     cfg: &ParallaxConfig,
-) -> Result<ParallaxResult, DetectError> {
+) -> Result<ParallaxResult, ChangeError> {
     cfg.validate()?;
     let focal_px = camera.mean_focal_length_px();
     let mut result = ParallaxResult::default();
@@ -512,8 +513,19 @@ pub fn find_objects(
         .iter()
         .map(|s| Vector3::from(s.point_world_m))
         .collect();
-    let labels = dbscan_3d(&positions, cfg.cluster_eps_m, cfg.cluster_min_points);
-    let n_clusters = labels.iter().filter_map(|l| *l).max().map_or(0, |m| m + 1);
+    let seed_points: Vec<[f64; 3]> = seeds.iter().map(|s| s.point_world_m).collect();
+    let clustering = dbscan(
+        &seed_points,
+        &DbscanParams {
+            eps: cfg.cluster_eps_m,
+            min_points: cfg.cluster_min_points,
+        },
+    )
+    .map_err(|e| ChangeError::InvalidConfig {
+        field: "ParallaxConfig (DBSCAN)",
+        value: e.to_string(),
+        reason: "rejected by DBSCAN",
+    })?;
 
     // Ground heights come from the visible map points' world positions.
     let map_positions = map_positions_enu_m;
@@ -524,8 +536,8 @@ pub fn find_objects(
         .collect();
     let (w, h) = (camera.width_px() as f32, camera.height_px() as f32);
     let mut objects = Vec::new();
-    for c in 0..n_clusters {
-        let members: Vec<usize> = (0..seeds.len()).filter(|&k| labels[k] == Some(c)).collect();
+    for members in clustering.members() {
+        let members: Vec<usize> = members.iter().map(|&k| k as usize).collect();
         if members.len() < cfg.cluster_min_points {
             continue;
         }
@@ -658,42 +670,6 @@ fn merge_overlapping(mut objects: Vec<ObjectRegion>, min_iou: f32) -> Vec<Object
     }
 }
 
-/// Exact DBSCAN (scikit-learn semantics) over a few hundred 3D points, O(n²).
-fn dbscan_3d(points: &[Vector3<f64>], eps: f64, min_points: usize) -> Vec<Option<usize>> {
-    let n = points.len();
-    let eps_sq = eps * eps;
-    let neighbours: Vec<Vec<usize>> = (0..n)
-        .map(|i| {
-            (0..n)
-                .filter(|&j| (points[i] - points[j]).norm_squared() <= eps_sq)
-                .collect()
-        })
-        .collect();
-    let core: Vec<bool> = neighbours.iter().map(|v| v.len() >= min_points).collect();
-    let mut labels = vec![None; n];
-    let mut next = 0;
-    for i in 0..n {
-        if labels[i].is_some() || !core[i] {
-            continue;
-        }
-        labels[i] = Some(next);
-        let mut stack = vec![i];
-        while let Some(p) = stack.pop() {
-            if !core[p] {
-                continue;
-            }
-            for &q in &neighbours[p] {
-                if labels[q].is_none() {
-                    labels[q] = Some(next);
-                    stack.push(q);
-                }
-            }
-        }
-        next += 1;
-    }
-    labels
-}
-
 fn percentile(values: &mut [f64], q: f64) -> Option<f64> {
     if values.is_empty() {
         return None;
@@ -815,8 +791,8 @@ impl PixelGrid {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::features::Keypoint;
-    use crate::matching::MatchStats;
+    use mapdelta_detect::features::Keypoint;
+    use mapdelta_detect::matching::MatchStats;
     use mapdelta_geom::camera::CameraModel;
     use nalgebra::{Rotation3, UnitQuaternion};
 

@@ -23,16 +23,14 @@
 //! - [`change_regions`] keeps the accepted regions and merges those whose boxes come within
 //!   [`RegionConfig::merge_gap_px`] of each other ([`merge_regions`]): DBSCAN splits a large,
 //!   near object whose feature density dips below the core threshold.
-//! - [`crop_region`] cuts a region (plus padding) out of the frame for the classifier.
 
-use image::RgbImage;
 use mapdelta_dbscan::{Clustering, Dbscan, DbscanParams};
 
-use crate::bucket::bucket_sort_into;
-use crate::error::DetectError;
-use crate::features::FrameFeatures;
-use crate::matching::{MatchResult, UnmatchedReason};
-use crate::projection::ProjectedPoint;
+use crate::error::ChangeError;
+use mapdelta_detect::bucket::bucket_sort_into;
+use mapdelta_detect::features::FrameFeatures;
+use mapdelta_detect::matching::{MatchResult, UnmatchedReason};
+use mapdelta_detect::projection::ProjectedPoint;
 
 /// Default DBSCAN radius, pixels.
 pub const DEFAULT_EPS_PX: f64 = 18.0;
@@ -106,9 +104,9 @@ impl Default for RegionConfig {
 
 impl RegionConfig {
     /// Checks every field's range.
-    pub fn validate(&self) -> Result<(), DetectError> {
+    pub fn validate(&self) -> Result<(), ChangeError> {
         let bad = |field: &'static str, value: String, reason: &'static str| {
-            Err(DetectError::InvalidConfig {
+            Err(ChangeError::InvalidConfig {
                 field,
                 value,
                 reason,
@@ -226,7 +224,7 @@ pub fn candidate_regions(
     result: &MatchResult,
     camera_size_px: (u32, u32),
     cfg: &RegionConfig,
-) -> Result<Vec<ChangeRegion>, DetectError> {
+) -> Result<Vec<ChangeRegion>, ChangeError> {
     candidate_regions_in_bands(features, projected, result, camera_size_px, cfg, None)
 }
 
@@ -240,7 +238,7 @@ fn candidate_regions_in_bands(
     camera_size_px: (u32, u32),
     cfg: &RegionConfig,
     bands: Option<usize>,
-) -> Result<Vec<ChangeRegion>, DetectError> {
+) -> Result<Vec<ChangeRegion>, ChangeError> {
     cfg.validate()?;
     features.validate()?;
     let kps = &features.keypoints;
@@ -259,12 +257,12 @@ fn candidate_regions_in_bands(
         .run(
             &points,
             &DbscanParams {
-                eps_px: cfg.eps_px,
+                eps: cfg.eps_px,
                 min_points: cfg.min_points,
             },
             &mut clustering,
         )
-        .map_err(|e| DetectError::InvalidConfig {
+        .map_err(|e| ChangeError::InvalidConfig {
             field: "RegionConfig (DBSCAN)",
             value: e.to_string(),
             reason: "rejected by DBSCAN",
@@ -501,7 +499,7 @@ pub fn change_regions(
     result: &MatchResult,
     camera_size_px: (u32, u32),
     cfg: &RegionConfig,
-) -> Result<Vec<ChangeRegion>, DetectError> {
+) -> Result<Vec<ChangeRegion>, ChangeError> {
     let mut regions = candidate_regions(features, projected, result, camera_size_px, cfg)?;
     regions.retain(|r| r.accepted);
     Ok(merge_regions(regions, cfg.merge_gap_px))
@@ -566,31 +564,6 @@ pub fn merge_regions(regions: Vec<ChangeRegion>, gap_px: f32) -> Vec<ChangeRegio
         m.density = m.feature_count as f32 / ((b[2] - b[0]) * (b[3] - b[1])).max(1.0);
     }
     out
-}
-
-/// Crop of `image` around `bbox_px` (`[x_min, y_min, x_max, y_max]`, pixels, max exclusive)
-/// grown by `padding_px` on each side and clipped to the image; `None` when the clipped box is
-/// empty or any input is not finite.
-pub fn crop_region(image: &RgbImage, bbox_px: [f32; 4], padding_px: f32) -> Option<RgbImage> {
-    if !(bbox_px.iter().all(|v| v.is_finite()) && padding_px.is_finite()) {
-        return None;
-    }
-    let (w, h) = (image.width() as f32, image.height() as f32);
-    let x0 = (bbox_px[0] - padding_px).floor().clamp(0.0, w);
-    let y0 = (bbox_px[1] - padding_px).floor().clamp(0.0, h);
-    let x1 = (bbox_px[2] + padding_px).ceil().clamp(0.0, w);
-    let y1 = (bbox_px[3] + padding_px).ceil().clamp(0.0, h);
-    if x1 <= x0 || y1 <= y0 {
-        return None;
-    }
-    let view = image::imageops::crop_imm(
-        image,
-        x0 as u32,
-        y0 as u32,
-        (x1 - x0) as u32,
-        (y1 - y0) as u32,
-    );
-    Some(view.to_image())
 }
 
 /// Height of a row band of the score's box scans, pixels.
@@ -688,7 +661,9 @@ fn rate(count: usize, total: usize) -> f32 {
     }
 }
 
-fn bbox_of<'a>(kps: impl Iterator<Item = &'a crate::features::Keypoint>) -> Option<[f32; 4]> {
+fn bbox_of<'a>(
+    kps: impl Iterator<Item = &'a mapdelta_detect::features::Keypoint>,
+) -> Option<[f32; 4]> {
     let mut b = [
         f32::INFINITY,
         f32::INFINITY,
@@ -740,8 +715,8 @@ pub fn binomial_llr(k: u32, n: u32, p1: f64, p0: f64) -> f64 {
 #[allow(clippy::unwrap_used)]
 mod tests {
     use super::*;
-    use crate::matching::Match;
-    use crate::test_support::kp;
+    use mapdelta_detect::matching::Match;
+    use mapdelta_detect::testing::kp;
 
     #[test]
     fn binomial_llr_values() {
@@ -888,7 +863,8 @@ mod tests {
     /// Random features and projected points (some outside the image, some not finite), a
     /// random match result, and clusters from a few blobs of unmatched features.
     fn random_frame(seed: u64) -> (FrameFeatures, Vec<ProjectedPoint>, MatchResult) {
-        let mut rng = crate::test_support::XorShift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+        let mut rng =
+            mapdelta_detect::testing::XorShift(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
         let mut next = move || (rng.next_u64() >> 11) as f32 / (1u64 << 53) as f32;
         let mut keypoints = Vec::new();
         for _ in 0..6 {
@@ -1042,7 +1018,7 @@ mod tests {
         ] {
             assert!(matches!(
                 candidate_regions(&f, &p, &r, (600, 500), &cfg),
-                Err(DetectError::InvalidConfig { .. })
+                Err(ChangeError::InvalidConfig { .. })
             ));
         }
     }
@@ -1074,18 +1050,5 @@ mod tests {
         // A 5 px gap is not bridged by a 4 px merge distance; negative disables merging.
         assert_eq!(merge_regions(parts.clone(), 4.0).len(), 3);
         assert_eq!(merge_regions(parts, -1.0).len(), 3);
-    }
-
-    #[test]
-    fn crop_clips_and_pads() {
-        let mut img = RgbImage::new(100, 50);
-        img.put_pixel(10, 10, image::Rgb([255, 0, 0]));
-        let c = crop_region(&img, [10.0, 10.0, 20.0, 20.0], 2.0).unwrap();
-        assert_eq!((c.width(), c.height()), (14, 14));
-        assert_eq!(c.get_pixel(2, 2), &image::Rgb([255, 0, 0]));
-        let c = crop_region(&img, [90.0, 40.0, 120.0, 80.0], 5.0).unwrap();
-        assert_eq!((c.width(), c.height()), (15, 15));
-        assert!(crop_region(&img, [200.0, 10.0, 220.0, 20.0], 0.0).is_none());
-        assert!(crop_region(&img, [f32::NAN, 10.0, 20.0, 20.0], 0.0).is_none());
     }
 }

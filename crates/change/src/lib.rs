@@ -1,0 +1,22 @@
+//! Which unexplained features are a new object.
+//!
+//! [`mapdelta_detect`] decides which frame features the map explains; this crate takes the
+//! rest. Two tests, one per evidence level (see `docs/change-score.md`):
+//! - [`regions`]: single frame. DBSCAN clusters the unmatched features in the image; a cluster
+//!   is scored by how much more often its features fail to match than the frame's background
+//!   rate ([`ChangeRegion`]).
+//! - [`parallax`]: several frames. Unmatched features are triangulated against neighbouring
+//!   frames; those that lie in front of the mapped surface are clustered in 3D
+//!   ([`ObjectRegion`]).
+//!
+//! Boundary: inputs are a frame's [`FrameFeatures`](mapdelta_detect::FrameFeatures), its final
+//! projection and match result; outputs are pixel boxes with scores (and, for the multi-view
+//! test, world positions in the map's ENU frame, metres). Nothing here reads files or images.
+
+mod error;
+pub mod parallax;
+pub mod regions;
+
+pub use error::ChangeError;
+pub use parallax::{find_objects, ObjectRegion, ParallaxConfig, ParallaxResult, View};
+pub use regions::{change_regions, ChangeRegion, RegionConfig};
