@@ -14,6 +14,7 @@ use nalgebra::Vector3;
 
 use crate::error::MapError;
 use crate::format::{CameraRecord, PointVisibility, MAX_ABS_COORD_M};
+use crate::free_space::Observations;
 use crate::writer::MapInput;
 
 /// A 128-byte SIFT descriptor.
@@ -167,6 +168,30 @@ pub fn build_from_colmap(
     progress: &mut dyn FnMut(BuildStage, u64, u64),
 ) -> Result<MapInput, BuildError> {
     let recon = mapdelta_colmap::read_model(model_dir)?;
+    build_from_model(&recon, database, origin, progress)
+}
+
+/// [`build_from_colmap`], plus the [`Observations`] of the model's points (index-aligned with
+/// the returned input), for a map with a free-space map
+/// ([`crate::write_map_file_with_free_space`]).
+pub fn build_from_colmap_with_observations(
+    model_dir: &Path,
+    database: &Path,
+    origin: Geodetic,
+    progress: &mut dyn FnMut(BuildStage, u64, u64),
+) -> Result<(MapInput, Observations), BuildError> {
+    let recon = mapdelta_colmap::read_model(model_dir)?;
+    let input = build_from_model(&recon, database, origin, progress)?;
+    let obs = observations_of(&recon)?;
+    Ok((input, obs))
+}
+
+fn build_from_model(
+    recon: &Reconstruction,
+    database: &Path,
+    origin: Geodetic,
+    progress: &mut dyn FnMut(BuildStage, u64, u64),
+) -> Result<MapInput, BuildError> {
     let db = Database::open(database)?;
     let db_names: BTreeMap<u32, String> = db
         .images()?
@@ -200,7 +225,60 @@ pub fn build_from_colmap(
         }
         Ok(rows)
     };
-    build_map_input(&recon, origin, descriptors_of, progress)
+    build_map_input(recon, origin, descriptors_of, progress)
+}
+
+/// Camera centre of every image of the model, ENU metres, by `IMAGE_ID`.
+fn camera_centers(recon: &Reconstruction) -> Result<BTreeMap<u32, Vector3<f64>>, BuildError> {
+    let mut centers = BTreeMap::new();
+    for img in recon.images.values() {
+        let pose = Pose::<CameraFrame, World>::from_wxyz_translation(
+            img.q_cam_from_world_wxyz,
+            img.t_cam_from_world_m,
+        )
+        .map_err(|e| BuildError::BadPose {
+            image_id: img.image_id,
+            message: e.to_string(),
+        })?;
+        let c = pose.center_in_a();
+        if !c.iter().all(|v| v.is_finite()) {
+            return Err(BuildError::BadPose {
+                image_id: img.image_id,
+                message: "camera centre is not finite".to_string(),
+            });
+        }
+        centers.insert(img.image_id, c);
+    }
+    Ok(centers)
+}
+
+/// The observation rays of a model: for each point, in the order [`build_map_input`] stores
+/// them (ascending `POINT3D_ID`), the images of its track, as indices into the camera centres
+/// of the model's images (ascending `IMAGE_ID`). An image that sees a point twice counts once.
+pub fn observations_of(recon: &Reconstruction) -> Result<Observations, BuildError> {
+    let centers = camera_centers(recon)?;
+    let index_of: BTreeMap<u32, u32> = centers
+        .keys()
+        .enumerate()
+        .map(|(i, &id)| (id, i as u32))
+        .collect();
+    let mut tracks = Vec::with_capacity(recon.points3d.len());
+    for p in recon.points3d.values() {
+        let mut cams = Vec::with_capacity(p.track.len());
+        for (element, t) in p.track.iter().enumerate() {
+            let i = index_of.get(&t.image_id).ok_or(BuildError::MissingImage {
+                point3d_id: p.point3d_id,
+                element,
+                image_id: t.image_id,
+            })?;
+            cams.push(*i);
+        }
+        cams.sort_unstable();
+        cams.dedup();
+        tracks.push(cams);
+    }
+    let centers_enu_m = centers.values().map(|c| [c.x, c.y, c.z]).collect();
+    Ok(Observations::from_tracks(centers_enu_m, tracks))
 }
 
 /// Progress of a build, reported to a callback.
@@ -332,25 +410,7 @@ where
             params: cam.params.clone(),
         });
     }
-    let mut centers: BTreeMap<u32, Vector3<f64>> = BTreeMap::new();
-    for img in recon.images.values() {
-        let pose = Pose::<CameraFrame, World>::from_wxyz_translation(
-            img.q_cam_from_world_wxyz,
-            img.t_cam_from_world_m,
-        )
-        .map_err(|e| BuildError::BadPose {
-            image_id: img.image_id,
-            message: e.to_string(),
-        })?;
-        let c = pose.center_in_a();
-        if !c.iter().all(|v| v.is_finite()) {
-            return Err(BuildError::BadPose {
-                image_id: img.image_id,
-                message: "camera centre is not finite".to_string(),
-            });
-        }
-        centers.insert(img.image_id, c);
-    }
+    let centers = camera_centers(recon)?;
 
     let n = recon.points3d.len();
     let mut positions = Vec::with_capacity(n);

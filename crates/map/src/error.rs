@@ -181,6 +181,14 @@ pub enum MapError {
         /// What is wrong.
         message: String,
     },
+    /// The free-space map contradicts itself (found by [`crate::Map::verify_free_space`]).
+    #[error("section free_space, entry {entry}: {message}")]
+    InvalidFreeSpace {
+        /// Index in the free_space section.
+        entry: usize,
+        /// What is wrong.
+        message: String,
+    },
     /// Input given to the writer is invalid.
     #[error("map input, point {index} (COLMAP id {point_id}): {message}")]
     InvalidPoint {

@@ -171,7 +171,8 @@ pub struct Header {
     pub created_by: String,
 }
 
-/// The kinds of section a version-1 map holds, each exactly once.
+/// The kinds of section a version-1 map holds. The first five are required, each exactly once;
+/// the two free-space kinds are optional (both or neither, see [`SectionKind::required`]).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum SectionKind {
     /// `[f32; 3]` per point: ENU position, metres.
@@ -184,17 +185,30 @@ pub enum SectionKind {
     PointIds,
     /// [`VoxelEntry`] per non-empty voxel, sorted by Morton code.
     Voxels,
+    /// One [`FreeSpaceParams`]: grid and model of the free-space map.
+    FreeSpaceParams,
+    /// [`FreeSpaceVoxel`] per observed voxel of the free-space map, sorted by Morton code.
+    FreeSpace,
 }
 
 impl SectionKind {
     /// All kinds, in file order.
-    pub const ALL: [SectionKind; 5] = [
+    pub const ALL: [SectionKind; 7] = [
         SectionKind::Positions,
         SectionKind::Descriptors,
         SectionKind::Visibility,
         SectionKind::PointIds,
         SectionKind::Voxels,
+        SectionKind::FreeSpaceParams,
+        SectionKind::FreeSpace,
     ];
+
+    /// Whether every map must hold the section. The free-space sections are optional: maps
+    /// written before they existed (or without observations) have neither, and readers that
+    /// predate them skip them as unknown kinds.
+    pub fn required(self) -> bool {
+        !matches!(self, SectionKind::FreeSpaceParams | SectionKind::FreeSpace)
+    }
 
     /// The number stored in [`SectionEntry::kind`].
     pub fn id(self) -> u32 {
@@ -204,6 +218,8 @@ impl SectionKind {
             SectionKind::Visibility => 3,
             SectionKind::PointIds => 4,
             SectionKind::Voxels => 5,
+            SectionKind::FreeSpaceParams => 6,
+            SectionKind::FreeSpace => 7,
         }
     }
 
@@ -220,6 +236,8 @@ impl SectionKind {
             SectionKind::Visibility => "visibility",
             SectionKind::PointIds => "point_ids",
             SectionKind::Voxels => "voxels",
+            SectionKind::FreeSpaceParams => "free_space_params",
+            SectionKind::FreeSpace => "free_space",
         }
     }
 
@@ -231,6 +249,8 @@ impl SectionKind {
             SectionKind::Visibility => std::mem::size_of::<PointVisibility>() as u32,
             SectionKind::PointIds => 8,
             SectionKind::Voxels => std::mem::size_of::<VoxelEntry>() as u32,
+            SectionKind::FreeSpaceParams => std::mem::size_of::<FreeSpaceParams>() as u32,
+            SectionKind::FreeSpace => std::mem::size_of::<FreeSpaceVoxel>() as u32,
         }
     }
 
@@ -242,12 +262,21 @@ impl SectionKind {
             SectionKind::Visibility => 4,
             SectionKind::PointIds => 8,
             SectionKind::Voxels => 8,
+            SectionKind::FreeSpaceParams => 8,
+            SectionKind::FreeSpace => 4,
         }
     }
 
-    /// Whether the section has one element per point (otherwise one per voxel).
+    /// Whether the section has one element per point (otherwise one per voxel, or for the
+    /// free-space kinds a count of their own).
     pub fn per_point(self) -> bool {
-        !matches!(self, SectionKind::Voxels)
+        matches!(
+            self,
+            SectionKind::Positions
+                | SectionKind::Descriptors
+                | SectionKind::Visibility
+                | SectionKind::PointIds
+        )
     }
 }
 
@@ -292,6 +321,85 @@ pub struct VoxelEntry {
     pub first_point: u32,
     /// Number of points in the voxel (at least 1).
     pub point_count: u32,
+}
+
+/// Largest number of voxels along one axis of the free-space grid (16 bits per axis, so a
+/// Morton code fits the 48 bits of [`FreeSpaceVoxel`]).
+pub const FREE_SPACE_MAX_DIM: u32 = 1 << 16;
+/// Log-odds per unit of [`FreeSpaceVoxel::log_odds_milli`]: stored values are thousandths.
+pub const FREE_SPACE_LOG_ODDS_QUANTUM: f32 = 0.001;
+
+/// Grid and sensor model of the free-space map (section `free_space_params`, one element).
+///
+/// The free-space grid is independent of the spatial index's grid: voxel `(ix, iy, iz)`
+/// covers `origin_enu_m + [ix, iy, iz] * voxel_size_m` to `... + voxel_size_m` on each axis.
+/// 104 bytes, `repr(C)`, no padding, little-endian on disk.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct FreeSpaceParams {
+    /// ENU position of the grid's minimum corner, metres.
+    pub origin_enu_m: [f64; 3],
+    /// Edge length of a voxel (cube), metres.
+    pub voxel_size_m: f64,
+    /// Distance before each map point at which its observation ray stopped clearing space,
+    /// metres.
+    pub surface_margin_m: f64,
+    /// Number of entries of the `free_space` section (voxels touched by at least one ray).
+    pub voxel_count: u64,
+    /// Entries classified [`crate::Occupancy::Free`].
+    pub free_count: u64,
+    /// Entries classified [`crate::Occupancy::Occupied`].
+    pub occupied_count: u64,
+    /// Observation rays (camera centre -> map point) integrated.
+    pub ray_count: u64,
+    /// Number of voxels along East, North, Up (each 1 ..= 2^16).
+    pub dims: [u32; 3],
+    /// Log-odds added to the voxel holding a map point per observing image.
+    pub log_odds_hit: f32,
+    /// Log-odds added (a negative number) to a voxel a ray crosses, per image.
+    pub log_odds_miss: f32,
+    /// Lower clamp of the log-odds.
+    pub log_odds_min: f32,
+    /// Upper clamp of the log-odds.
+    pub log_odds_max: f32,
+    /// Zero.
+    pub reserved: u32,
+}
+
+/// One observed voxel of the free-space map: a 48-bit Morton code (16 bits per axis, x in the
+/// lowest bit, split into a low `u32` and a high `u16`) and its clamped log-odds of being
+/// occupied, in thousandths. Entries are sorted by strictly increasing Morton code.
+/// 8 bytes, `repr(C)`, no padding.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Pod, Zeroable)]
+pub struct FreeSpaceVoxel {
+    /// Bits 0..32 of the Morton code.
+    pub morton_lo: u32,
+    /// Bits 32..48 of the Morton code.
+    pub morton_hi: u16,
+    /// Log-odds of occupancy x 1000 (see [`FREE_SPACE_LOG_ODDS_QUANTUM`]).
+    pub log_odds_milli: i16,
+}
+
+impl FreeSpaceVoxel {
+    /// An entry for a Morton code (< 2^48; higher bits are dropped) and a stored log-odds.
+    pub fn new(morton: u64, log_odds_milli: i16) -> Self {
+        Self {
+            morton_lo: morton as u32,
+            morton_hi: (morton >> 32) as u16,
+            log_odds_milli,
+        }
+    }
+
+    /// The 48-bit Morton code.
+    pub fn morton(&self) -> u64 {
+        u64::from(self.morton_lo) | (u64::from(self.morton_hi) << 32)
+    }
+
+    /// The log-odds of occupancy.
+    pub fn log_odds(&self) -> f32 {
+        f32::from(self.log_odds_milli) * FREE_SPACE_LOG_ODDS_QUANTUM
+    }
 }
 
 /// Spreads the low 21 bits of `v` so that bit i lands at bit 3i.
@@ -377,6 +485,11 @@ mod tests {
     fn element_sizes_match_the_types() {
         assert_eq!(std::mem::size_of::<PointVisibility>(), 32);
         assert_eq!(std::mem::size_of::<VoxelEntry>(), 16);
+        assert_eq!(std::mem::size_of::<FreeSpaceParams>(), 104);
+        assert_eq!(std::mem::size_of::<FreeSpaceVoxel>(), 8);
+        let v = FreeSpaceVoxel::new(0xabcd_1234_5678, -2000);
+        assert_eq!(v.morton(), 0xabcd_1234_5678);
+        assert_eq!(v.log_odds(), -2.0);
         for k in SectionKind::ALL {
             assert_eq!(SectionKind::from_id(k.id()), Some(k));
             assert!(k.min_alignment().is_power_of_two());

@@ -10,10 +10,11 @@ use memmap2::Mmap;
 
 use crate::error::MapError;
 use crate::format::{
-    CameraRecord, Header, PointVisibility, Preamble, SectionEntry, SectionKind, VoxelEntry, MAGIC,
-    MAX_ALIGNMENT, MAX_CAMERAS, MAX_GRID_DIM, MAX_HEADER_LEN, MAX_POINTS, MAX_READ_VERSION,
-    MAX_SECTIONS, MIN_READ_VERSION, PREAMBLE_LEN,
+    CameraRecord, FreeSpaceParams, FreeSpaceVoxel, Header, PointVisibility, Preamble, SectionEntry,
+    SectionKind, VoxelEntry, MAGIC, MAX_ALIGNMENT, MAX_CAMERAS, MAX_GRID_DIM, MAX_HEADER_LEN,
+    MAX_POINTS, MAX_READ_VERSION, MAX_SECTIONS, MIN_READ_VERSION, PREAMBLE_LEN,
 };
+use crate::free_space::{check_params, FreeSpace};
 use crate::index::{Frustum, FrustumQuery, Grid};
 
 /// A block of 16 bytes aligned to 16, the storage unit of [`AlignedBytes`].
@@ -88,6 +89,8 @@ struct Layout {
     visibility: Range<usize>,
     point_ids: Range<usize>,
     voxels: Range<usize>,
+    /// The `free_space_params` and `free_space` sections, when the map has them.
+    free_space: Option<(Range<usize>, Range<usize>)>,
 }
 
 /// Summary of one section, for `inspect`.
@@ -116,6 +119,7 @@ pub struct Map<D: AsRef<[u8]> = Mmap> {
     layout: Layout,
     grid: Grid,
     format_version: u32,
+    free_space_params: Option<FreeSpaceParams>,
 }
 
 impl Map<Mmap> {
@@ -340,7 +344,7 @@ fn check_header_fields(header: &Header) -> Result<Grid, MapError> {
 
 /// Checks the section table against the data length and the counts.
 fn check_sections(header: &Header, data_len: u64, header_end: u64) -> Result<Layout, MapError> {
-    let mut found: [Option<Range<usize>>; 5] = Default::default();
+    let mut found: [Option<Range<usize>>; SectionKind::ALL.len()] = Default::default();
     for (index, s) in header.sections.iter().enumerate() {
         let bad = |message: String| MapError::InvalidSection {
             section: section_name(s.kind),
@@ -398,13 +402,19 @@ fn check_sections(header: &Header, data_len: u64, header_end: u64) -> Result<Lay
                     kind.min_alignment()
                 )));
             }
-            let count = if kind.per_point() {
-                header.point_count
-            } else {
-                header.voxel_count
+            let count = match kind {
+                _ if kind.per_point() => Some(header.point_count),
+                SectionKind::Voxels => Some(header.voxel_count),
+                SectionKind::FreeSpaceParams => Some(1),
+                // Counted by its parameters, checked with them.
+                _ => None,
             };
-            let expected = count.checked_mul(u64::from(kind.element_size()));
+            let expected = match count {
+                Some(count) => count.checked_mul(u64::from(kind.element_size())),
+                None => Some(s.length - s.length % u64::from(kind.element_size())),
+            };
             if expected != Some(s.length) {
+                let count = count.map_or("a whole number".to_string(), |c| c.to_string());
                 return Err(bad(format!(
                     "length should be {count} x {} bytes",
                     kind.element_size()
@@ -435,33 +445,88 @@ fn check_sections(header: &Header, data_len: u64, header_end: u64) -> Result<Lay
             }
         }
     }
-    let take = |i: usize| -> Result<Range<usize>, MapError> {
-        found
-            .get(i)
-            .cloned()
-            .flatten()
-            .ok_or(MapError::MissingSection {
-                section: SectionKind::ALL.get(i).map(|k| k.name()).unwrap_or("?"),
+    let get = |kind: SectionKind| -> Option<Range<usize>> {
+        SectionKind::ALL
+            .iter()
+            .position(|&k| k == kind)
+            .and_then(|i| found.get(i).cloned().flatten())
+    };
+    let take = |kind: SectionKind| -> Result<Range<usize>, MapError> {
+        get(kind).ok_or(MapError::MissingSection {
+            section: kind.name(),
+        })
+    };
+    let free_space = match (
+        get(SectionKind::FreeSpaceParams),
+        get(SectionKind::FreeSpace),
+    ) {
+        (Some(p), Some(v)) => Some((p, v)),
+        (None, None) => None,
+        // One without the other.
+        (Some(_), None) => {
+            return Err(MapError::MissingSection {
+                section: SectionKind::FreeSpace.name(),
             })
+        }
+        (None, Some(_)) => {
+            return Err(MapError::MissingSection {
+                section: SectionKind::FreeSpaceParams.name(),
+            })
+        }
     };
     Ok(Layout {
-        positions: take(0)?,
-        descriptors: take(1)?,
-        visibility: take(2)?,
-        point_ids: take(3)?,
-        voxels: take(4)?,
+        positions: take(SectionKind::Positions)?,
+        descriptors: take(SectionKind::Descriptors)?,
+        visibility: take(SectionKind::Visibility)?,
+        point_ids: take(SectionKind::PointIds)?,
+        voxels: take(SectionKind::Voxels)?,
+        free_space,
     })
+}
+
+/// Reads and checks the free-space parameters against their section table entry.
+fn check_free_space(
+    bytes: &[u8],
+    header: &Header,
+    layout: &Layout,
+) -> Result<Option<FreeSpaceParams>, MapError> {
+    let Some((params_range, voxels_range)) = &layout.free_space else {
+        return Ok(None);
+    };
+    let index = header
+        .sections
+        .iter()
+        .position(|s| s.kind == SectionKind::FreeSpaceParams.id())
+        .unwrap_or(0);
+    let entry = header.sections.get(index);
+    let bad = |message: String| MapError::InvalidSection {
+        section: SectionKind::FreeSpaceParams.name().to_string(),
+        index,
+        offset: entry.map_or(0, |e| e.offset),
+        length: entry.map_or(0, |e| e.length),
+        message,
+    };
+    let params = view::<FreeSpaceParams>(bytes, params_range)
+        .first()
+        .copied()
+        .ok_or_else(|| bad("cannot be read as one parameter record".to_string()))?;
+    check_params(&params, voxels_range.len() as u64).map_err(bad)?;
+    Ok(Some(params))
 }
 
 /// Checks that each section can be viewed as its element type at its address in memory.
 fn check_alignment(bytes: &[u8], layout: &Layout) -> Result<(), MapError> {
-    let checks: [(SectionKind, &Range<usize>); 5] = [
+    let mut checks: Vec<(SectionKind, &Range<usize>)> = vec![
         (SectionKind::Positions, &layout.positions),
         (SectionKind::Descriptors, &layout.descriptors),
         (SectionKind::Visibility, &layout.visibility),
         (SectionKind::PointIds, &layout.point_ids),
         (SectionKind::Voxels, &layout.voxels),
     ];
+    if let Some((p, v)) = &layout.free_space {
+        checks.push((SectionKind::FreeSpaceParams, p));
+        checks.push((SectionKind::FreeSpace, v));
+    }
     for (kind, range) in checks {
         let slice = bytes.get(range.clone()).unwrap_or(&[]);
         let address = slice.as_ptr() as usize;
@@ -502,6 +567,7 @@ impl<D: AsRef<[u8]>> Map<D> {
         let header_end = (PREAMBLE_LEN as u64) + u64::from(pre.header_len);
         let layout = check_sections(&header, bytes.len() as u64, header_end)?;
         check_alignment(bytes, &layout)?;
+        let free_space_params = check_free_space(bytes, &header, &layout)?;
         let cameras = header
             .cameras
             .iter()
@@ -514,6 +580,7 @@ impl<D: AsRef<[u8]>> Map<D> {
             layout,
             grid,
             format_version: pre.format_version,
+            free_space_params,
         })
     }
 
@@ -618,10 +685,30 @@ impl<D: AsRef<[u8]>> Map<D> {
         Ok(())
     }
 
-    /// [`Map::verify_checksums`] then [`Map::verify_index`].
+    /// Checks the free-space map, if the map has one (O(entries)): Morton codes strictly
+    /// increasing and inside the free-space grid, log-odds within the stored clamp, and the
+    /// stored free / occupied counts. Errors are [`MapError::InvalidFreeSpace`].
+    pub fn verify_free_space(&self) -> Result<(), MapError> {
+        match self.free_space() {
+            Some(fs) => fs.verify(),
+            None => Ok(()),
+        }
+    }
+
+    /// [`Map::verify_checksums`], [`Map::verify_index`], then [`Map::verify_free_space`].
     pub fn verify(&self) -> Result<(), MapError> {
         self.verify_checksums()?;
-        self.verify_index()
+        self.verify_index()?;
+        self.verify_free_space()
+    }
+
+    /// The free-space map (which space the mapping cameras saw to be empty), or `None` if the
+    /// file has none (maps written before it existed, or without observations).
+    pub fn free_space(&self) -> Option<FreeSpace<'_>> {
+        let params = self.free_space_params?;
+        let (_, range) = self.layout.free_space.as_ref()?;
+        let voxels: &[FreeSpaceVoxel] = view(self.data.as_ref(), range);
+        Some(FreeSpace::new(params, voxels))
     }
 
     /// WGS84 origin of the local ENU frame of the positions.

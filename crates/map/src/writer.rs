@@ -12,6 +12,9 @@ use crate::format::{
     Preamble, SectionEntry, SectionKind, VoxelEntry, FORMAT_VERSION, MAX_ABS_COORD_M, MAX_GRID_DIM,
     MAX_HEADER_LEN, MAX_POINTS, PREAMBLE_LEN, SECTION_ALIGNMENT,
 };
+use crate::free_space::{
+    build_free_space, BuiltFreeSpace, FreeSpaceOptions, FreeSpaceStats, Observations,
+};
 use crate::index::Grid;
 use crate::reader::{camera_from_record, AlignedBytes};
 
@@ -43,6 +46,8 @@ pub struct WriteOptions {
     pub target_points_per_voxel: f64,
     /// Text stored in the header's `created_by`.
     pub created_by: String,
+    /// Settings of the free-space map (used by the `*_with_free_space` functions).
+    pub free_space: FreeSpaceOptions,
 }
 
 impl Default for WriteOptions {
@@ -51,6 +56,7 @@ impl Default for WriteOptions {
             voxel_size_m: None,
             target_points_per_voxel: DEFAULT_POINTS_PER_VOXEL,
             created_by: format!("mapdelta-map {}", env!("CARGO_PKG_VERSION")),
+            free_space: FreeSpaceOptions::default(),
         }
     }
 }
@@ -69,6 +75,10 @@ pub struct WriteSummary {
     pub grid: Grid,
     /// Total file length, bytes.
     pub file_len: u64,
+    /// The free-space map written, if any.
+    pub free_space: Option<FreeSpaceStats>,
+    /// Time spent integrating the observation rays into the free-space map, seconds.
+    pub free_space_seconds: f64,
 }
 
 /// A map sorted and indexed, ready to be encoded.
@@ -79,6 +89,9 @@ struct Prepared {
     grid: Grid,
     bounds_min: [f32; 3],
     bounds_max: [f32; 3],
+    /// The free-space map, when observations were given.
+    free: Option<BuiltFreeSpace>,
+    free_seconds: f64,
 }
 
 fn invalid_input(message: impl Into<String>) -> MapError {
@@ -226,8 +239,17 @@ fn auto_voxel_size(positions: &[[f32; 3]], lo: &[f32; 3], hi: &[f32; 3], target:
     size
 }
 
-fn prepare(input: &MapInput, opts: &WriteOptions) -> Result<Prepared, MapError> {
+fn prepare(
+    input: &MapInput,
+    obs: Option<&Observations>,
+    opts: &WriteOptions,
+) -> Result<Prepared, MapError> {
     check_input(input)?;
+    let started = std::time::Instant::now();
+    let free = obs
+        .map(|o| build_free_space(&input.positions_enu_m, o, &opts.free_space))
+        .transpose()?;
+    let free_seconds = started.elapsed().as_secs_f64();
     let positions = &input.positions_enu_m;
     let mut lo = [0.0f32; 3];
     let mut hi = [0.0f32; 3];
@@ -276,6 +298,8 @@ fn prepare(input: &MapInput, opts: &WriteOptions) -> Result<Prepared, MapError> 
         grid,
         bounds_min: lo,
         bounds_max: hi,
+        free,
+        free_seconds,
     })
 }
 
@@ -289,11 +313,28 @@ fn for_each_chunk(
     // Gather into a buffer of a few hundred KiB at a time.
     const CHUNK: usize = 2048;
     let mut buf: Vec<u8> = Vec::with_capacity(CHUNK * 128);
-    if kind == SectionKind::Voxels {
-        for chunk in prep.voxels.chunks(CHUNK) {
-            sink(bytemuck::cast_slice(chunk))?;
+    match kind {
+        SectionKind::Voxels => {
+            for chunk in prep.voxels.chunks(CHUNK) {
+                sink(bytemuck::cast_slice(chunk))?;
+            }
+            return Ok(());
         }
-        return Ok(());
+        SectionKind::FreeSpaceParams => {
+            if let Some(f) = &prep.free {
+                sink(bytemuck::bytes_of(&f.params))?;
+            }
+            return Ok(());
+        }
+        SectionKind::FreeSpace => {
+            if let Some(f) = &prep.free {
+                for chunk in f.voxels.chunks(CHUNK * 16) {
+                    sink(bytemuck::cast_slice(chunk))?;
+                }
+            }
+            return Ok(());
+        }
+        _ => {}
     }
     for idx in prep.order.chunks(CHUNK) {
         buf.clear();
@@ -308,7 +349,7 @@ fn for_each_chunk(
                     buf.extend_from_slice(bytemuck::bytes_of(&input.visibility[i]));
                 }
                 SectionKind::PointIds => buf.extend_from_slice(&input.point_ids[i].to_le_bytes()),
-                SectionKind::Voxels => {}
+                SectionKind::Voxels | SectionKind::FreeSpaceParams | SectionKind::FreeSpace => {}
             }
         }
         sink(&buf)?;
@@ -324,20 +365,46 @@ fn stream_error(source: std::io::Error) -> MapError {
     }
 }
 
-/// Encodes a map into `out` (any `Write`); returns what was written.
+/// Encodes a map without a free-space map into `out` (any `Write`); returns what was
+/// written. [`crate::Map::free_space`] of the result is `None`.
 pub fn encode_map<W: Write>(
     input: &MapInput,
+    opts: &WriteOptions,
+    out: W,
+) -> Result<WriteSummary, MapError> {
+    encode(input, None, opts, out)
+}
+
+/// Encodes a map into `out` with a free-space map integrated from `obs` (index-aligned with
+/// `input`'s points) with the settings `opts.free_space`; returns what was written.
+pub fn encode_map_with_free_space<W: Write>(
+    input: &MapInput,
+    obs: &Observations,
+    opts: &WriteOptions,
+    out: W,
+) -> Result<WriteSummary, MapError> {
+    encode(input, Some(obs), opts, out)
+}
+
+fn encode<W: Write>(
+    input: &MapInput,
+    obs: Option<&Observations>,
     opts: &WriteOptions,
     mut out: W,
 ) -> Result<WriteSummary, MapError> {
     if cfg!(target_endian = "big") {
         return Err(MapError::UnsupportedEndianness);
     }
-    let prep = prepare(input, opts)?;
+    let prep = prepare(input, obs, opts)?;
     let n = prep.order.len() as u64;
+    // The sections written: the required ones, and the free-space pair if built.
+    let kinds: Vec<SectionKind> = SectionKind::ALL
+        .into_iter()
+        .filter(|k| k.required() || prep.free.is_some())
+        .collect();
     // Pass 1: checksums.
     let mut crcs = Vec::new();
-    for kind in SectionKind::ALL {
+    for &kind in &kinds {
         let mut h = crc32fast::Hasher::new();
         for_each_chunk(input, &prep, kind, &mut |b| {
             h.update(b);
@@ -346,13 +413,14 @@ pub fn encode_map<W: Write>(
         .map_err(stream_error)?;
         crcs.push(h.finalize());
     }
-    let lengths: Vec<u64> = SectionKind::ALL
+    let lengths: Vec<u64> = kinds
         .iter()
         .map(|k| {
-            let count = if k.per_point() {
-                n
-            } else {
-                prep.voxels.len() as u64
+            let count = match k {
+                _ if k.per_point() => n,
+                SectionKind::Voxels => prep.voxels.len() as u64,
+                SectionKind::FreeSpaceParams => 1,
+                _ => prep.free.as_ref().map_or(0, |f| f.voxels.len() as u64),
             };
             count * u64::from(k.element_size())
         })
@@ -386,7 +454,7 @@ pub fn encode_map<W: Write>(
     for _ in 0..16 {
         let mut offset = data_start;
         header.sections.clear();
-        for (i, kind) in SectionKind::ALL.iter().enumerate() {
+        for (i, kind) in kinds.iter().enumerate() {
             offset = align_up(offset, align).ok_or_else(|| invalid_input("file too large"))?;
             header.sections.push(SectionEntry {
                 kind: kind.id(),
@@ -430,7 +498,7 @@ pub fn encode_map<W: Write>(
     put(&mut out, &preamble.to_bytes()).map_err(stream_error)?;
     put(&mut out, &header_bytes).map_err(stream_error)?;
     let zeros = [0u8; SECTION_ALIGNMENT as usize];
-    for (i, kind) in SectionKind::ALL.iter().enumerate() {
+    for (i, kind) in kinds.iter().enumerate() {
         let start = header.sections[i].offset;
         // Pad from the current position up to the section's offset.
         let current = if i == 0 {
@@ -453,23 +521,58 @@ pub fn encode_map<W: Write>(
         voxel_count: prep.voxels.len() as u64,
         grid: prep.grid,
         file_len,
+        free_space: prep.free.as_ref().map(|f| FreeSpaceStats::of(&f.params)),
+        free_space_seconds: prep.free_seconds,
     })
 }
 
-/// Encodes a map into an aligned in-memory buffer (ready for [`crate::Map::from_bytes`]).
+/// Encodes a map without a free-space map into an aligned in-memory buffer (ready for
+/// [`crate::Map::from_bytes`]).
 pub fn encode_map_to_bytes(
     input: &MapInput,
     opts: &WriteOptions,
 ) -> Result<(AlignedBytes, WriteSummary), MapError> {
     let mut v = Vec::new();
-    let summary = encode_map(input, opts, &mut v)?;
+    let summary = encode(input, None, opts, &mut v)?;
     Ok((AlignedBytes::copy_from(&v), summary))
 }
 
-/// Writes a map file atomically: to a temporary file beside `path`, synced, then renamed over
-/// `path` (an existing mapping of the old file stays valid).
+/// [`encode_map_to_bytes`] with a free-space map integrated from `obs` (see
+/// [`encode_map_with_free_space`]).
+pub fn encode_map_to_bytes_with_free_space(
+    input: &MapInput,
+    obs: &Observations,
+    opts: &WriteOptions,
+) -> Result<(AlignedBytes, WriteSummary), MapError> {
+    let mut v = Vec::new();
+    let summary = encode(input, Some(obs), opts, &mut v)?;
+    Ok((AlignedBytes::copy_from(&v), summary))
+}
+
+/// Writes a map file without a free-space map atomically: to a temporary file beside `path`,
+/// synced, then renamed over `path` (an existing mapping of the old file stays valid).
 pub fn write_map_file(
     input: &MapInput,
+    opts: &WriteOptions,
+    path: &Path,
+) -> Result<WriteSummary, MapError> {
+    write_file(input, None, opts, path)
+}
+
+/// [`write_map_file`] with a free-space map integrated from `obs` (see
+/// [`encode_map_with_free_space`]).
+pub fn write_map_file_with_free_space(
+    input: &MapInput,
+    obs: &Observations,
+    opts: &WriteOptions,
+    path: &Path,
+) -> Result<WriteSummary, MapError> {
+    write_file(input, Some(obs), opts, path)
+}
+
+fn write_file(
+    input: &MapInput,
+    obs: Option<&Observations>,
     opts: &WriteOptions,
     path: &Path,
 ) -> Result<WriteSummary, MapError> {
@@ -493,7 +596,7 @@ pub fn write_map_file(
     let result = (|| {
         let file = std::fs::File::create(&tmp).map_err(io("create", &tmp))?;
         let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
-        let summary = encode_map(input, opts, &mut w).map_err(|e| match e {
+        let summary = encode(input, obs, opts, &mut w).map_err(|e| match e {
             MapError::Io { action, source, .. } => MapError::Io {
                 path: tmp.clone(),
                 action,
