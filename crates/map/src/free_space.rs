@@ -189,10 +189,12 @@ pub(crate) struct BuiltFreeSpace {
 }
 
 /// Statistics of a free-space map.
-#[derive(Debug, Clone, Copy, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct FreeSpaceStats {
     /// Voxel edge length, metres.
     pub voxel_size_m: f64,
+    /// Where rays stopped clearing space before their point, metres.
+    pub surface_margin_m: f64,
     /// Voxels along East, North, Up.
     pub dims: [u32; 3],
     /// Stored (observed) voxels.
@@ -211,6 +213,7 @@ impl FreeSpaceStats {
     pub(crate) fn of(p: &FreeSpaceParams) -> Self {
         Self {
             voxel_size_m: p.voxel_size_m,
+            surface_margin_m: p.surface_margin_m,
             dims: p.dims,
             voxel_count: p.voxel_count,
             free_count: p.free_count,

@@ -4,6 +4,7 @@ use mapdelta_geom::geodesy::LocalTangentFrame;
 use nalgebra::Vector3;
 use serde::Serialize;
 
+use crate::free_space::FreeSpaceStats;
 use crate::reader::Map;
 
 /// Geodetic bounds (over the 8 corners of the ENU bounding box).
@@ -122,6 +123,8 @@ pub struct MapSummary {
     pub max_distance_m: Option<Stats>,
     /// The section table.
     pub sections: Vec<SectionSummary>,
+    /// The free-space map, if the file has one.
+    pub free_space: Option<FreeSpaceStats>,
 }
 
 impl MapSummary {
@@ -209,6 +212,7 @@ impl MapSummary {
                     crc32: s.entry.crc32,
                 })
                 .collect(),
+            free_space: map.free_space().map(|f| f.stats()),
         }
     }
 }

@@ -7,9 +7,12 @@ use std::path::{Path, PathBuf};
 use mapdelta_colmap::{Database, Reconstruction};
 use mapdelta_geom::geodesy::Geodetic;
 use mapdelta_map::build::{
-    build_from_colmap, build_map_input, default_database_path, BuildError, Descriptor,
+    build_from_colmap, build_from_colmap_with_observations, build_map_input, default_database_path,
+    BuildError, Descriptor,
 };
-use mapdelta_map::{encode_map_to_bytes, Map, WriteOptions};
+use mapdelta_map::{
+    encode_map_to_bytes, encode_map_to_bytes_with_free_space, Map, Occupancy, WriteOptions,
+};
 
 fn repo_root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -181,6 +184,69 @@ fn bundled_small_fixture_builds_and_matches_the_model() {
     let recon = mapdelta_colmap::read_model(&sparse).unwrap();
     let db = Database::open(&db_path).unwrap();
     check_against_model(&map, &recon, &db);
+}
+
+#[test]
+fn bundled_small_fixture_observations_and_free_space() {
+    let sparse = small_dir().join("sparse");
+    let db_path = small_dir().join("database.db");
+    let (input, obs) =
+        build_from_colmap_with_observations(&sparse, &db_path, origin(), &mut |_, _, _| {})
+            .unwrap();
+    let recon = mapdelta_colmap::read_model(&sparse).unwrap();
+    // Aligned with the input's points; cameras are the images by id, centres -R^T t.
+    assert_eq!(obs.point_count(), input.positions_enu_m.len());
+    let images: Vec<_> = recon.images.values().collect();
+    assert_eq!(obs.camera_centers_enu_m.len(), images.len());
+    for (img, c) in images.iter().zip(&obs.camera_centers_enu_m) {
+        let r = rot_from_wxyz(img.q_cam_from_world_wxyz);
+        let t = img.t_cam_from_world_m;
+        for j in 0..3 {
+            let e = -(r[0][j] * t[0] + r[1][j] * t[1] + r[2][j] * t[2]);
+            assert!((c[j] - e).abs() < 1e-9);
+        }
+    }
+    for (i, p) in recon.points3d.values().enumerate() {
+        assert_eq!(input.point_ids[i], p.point3d_id);
+        let mut want: Vec<u32> = p.track.iter().map(|t| t.image_id).collect();
+        want.sort_unstable();
+        want.dedup();
+        let got: Vec<u32> = obs
+            .track(i)
+            .iter()
+            .map(|&c| images[c as usize].image_id)
+            .collect();
+        assert_eq!(got, want);
+    }
+    let (bytes, summary) =
+        encode_map_to_bytes_with_free_space(&input, &obs, &WriteOptions::default()).unwrap();
+    let map = Map::from_bytes(bytes).unwrap();
+    map.verify().unwrap();
+    let fs = map.free_space().unwrap();
+    assert_eq!(Some(fs.stats()), summary.free_space);
+    // Map points lie on surfaces: most of their voxels are Occupied. Midway along a ray
+    // between a camera and a point it saw, space is mostly Free.
+    let pts = &input.positions_enu_m;
+    let occupied = pts
+        .iter()
+        .filter(|p| fs.occupancy_at(**p) == Occupancy::Occupied)
+        .count();
+    let (mut free, mut rays) = (0usize, 0usize);
+    for (i, p) in pts.iter().enumerate() {
+        for &c in obs.track(i) {
+            let c = obs.camera_centers_enu_m[c as usize];
+            let mid = [0, 1, 2].map(|a| ((c[a] + f64::from(p[a])) / 2.0) as f32);
+            rays += 1;
+            free += usize::from(fs.occupancy_at(mid) == Occupancy::Free);
+        }
+    }
+    let (occ_frac, free_frac) = (
+        occupied as f64 / pts.len() as f64,
+        free as f64 / rays as f64,
+    );
+    eprintln!("occupied point voxels {occ_frac:.3}, free ray midpoints {free_frac:.3}");
+    assert!(occ_frac > 0.9, "{occ_frac}");
+    assert!(free_frac > 0.85, "{free_frac}");
 }
 
 #[test]
