@@ -6,9 +6,13 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 use mapdelta_geom::geodesy::Geodetic;
-use mapdelta_map::build::{build_from_colmap, default_database_path, BuildStage};
+use mapdelta_map::build::{build_from_colmap_with_observations, default_database_path, BuildStage};
+use mapdelta_map::free_space::DEFAULT_FREE_SPACE_VOXEL_M;
 use mapdelta_map::summary::MapSummary;
-use mapdelta_map::{write_map_file, Map, WriteOptions};
+use mapdelta_map::{
+    write_map_file, write_map_file_with_free_space, FreeSpaceOptions, FreeSpaceStats, Map,
+    WriteOptions,
+};
 
 /// Arguments of `mapdelta map`.
 #[derive(Debug, clap::Args)]
@@ -21,12 +25,14 @@ pub struct Args {
 enum MapCommand {
     /// Compile a COLMAP model (TXT or BIN) and its database into one binary map file.
     Build(BuildArgs),
-    /// Check every checksum and the spatial index of a map file.
+    /// Check every checksum, the spatial index and the free-space map of a map file.
     Verify {
         /// The map file.
         file: PathBuf,
     },
-    /// Print point count, bounds, cameras, descriptor statistics, size and format version.
+    /// Print point count, bounds, cameras, descriptor statistics, free space, size and format
+    /// version.
+    #[command(visible_alias = "info")]
     Inspect {
         /// The map file.
         file: PathBuf,
@@ -67,6 +73,16 @@ struct BuildArgs {
     /// Voxel size of the spatial index, metres (default: about 32 points per voxel).
     #[arg(long)]
     voxel_size_m: Option<f64>,
+    /// Voxel size of the free-space map, metres.
+    #[arg(long, default_value_t = DEFAULT_FREE_SPACE_VOXEL_M)]
+    free_space_voxel_m: f64,
+    /// Observation rays stop clearing space this far before their map point, metres
+    /// (default: two free-space voxels).
+    #[arg(long)]
+    surface_margin_m: Option<f64>,
+    /// Write no free-space map (a smaller file; `free_space()` is then `None`).
+    #[arg(long)]
+    no_free_space: bool,
 }
 
 fn parse_origin(s: &str) -> Result<Geodetic, String> {
@@ -125,23 +141,32 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
             bar.set_position(done);
         }
     };
-    let input = build_from_colmap(&args.colmap, &database, args.origin, &mut progress)
-        .with_context(|| {
-            format!(
-                "building a map from {} and {}",
-                args.colmap.display(),
-                database.display()
-            )
-        })?;
+    let (input, observations) =
+        build_from_colmap_with_observations(&args.colmap, &database, args.origin, &mut progress)
+            .with_context(|| {
+                format!(
+                    "building a map from {} and {}",
+                    args.colmap.display(),
+                    database.display()
+                )
+            })?;
     if let Some(bar) = &bar {
         bar.finish_and_clear();
     }
     let opts = WriteOptions {
         voxel_size_m: args.voxel_size_m,
+        free_space: FreeSpaceOptions {
+            voxel_size_m: args.free_space_voxel_m,
+            surface_margin_m: args.surface_margin_m,
+        },
         ..WriteOptions::default()
     };
-    let summary = write_map_file(&input, &opts, &args.out)
-        .with_context(|| format!("writing {}", args.out.display()))?;
+    let summary = if args.no_free_space {
+        write_map_file(&input, &opts, &args.out)
+    } else {
+        write_map_file_with_free_space(&input, &observations, &opts, &args.out)
+    }
+    .with_context(|| format!("writing {}", args.out.display()))?;
     eprintln!(
         "wrote {}: {} points, {} voxels of {:.3} m, {} bytes in {:.2} s",
         args.out.display(),
@@ -151,7 +176,32 @@ fn build(args: BuildArgs) -> anyhow::Result<()> {
         summary.file_len,
         start.elapsed().as_secs_f64()
     );
+    if let Some(fs) = &summary.free_space {
+        eprintln!(
+            "free space: {} in {:.2} s",
+            free_space_line(fs),
+            summary.free_space_seconds
+        );
+    }
     Ok(())
+}
+
+/// One line of free-space statistics.
+fn free_space_line(fs: &FreeSpaceStats) -> String {
+    format!(
+        "{} voxels of {:.3} m (grid {} x {} x {}): {} free, {} occupied, {} uncertain; {} rays, margin {:.3} m, {} bytes",
+        fs.voxel_count,
+        fs.voxel_size_m,
+        fs.dims[0],
+        fs.dims[1],
+        fs.dims[2],
+        fs.free_count,
+        fs.occupied_count,
+        fs.voxel_count.saturating_sub(fs.free_count + fs.occupied_count),
+        fs.ray_count,
+        fs.surface_margin_m,
+        fs.bytes
+    )
 }
 
 fn open(file: &Path) -> anyhow::Result<Map> {
@@ -164,8 +214,14 @@ fn verify(file: &Path) -> anyhow::Result<()> {
         .with_context(|| format!("verifying {}", file.display()))?;
     map.verify_index()
         .with_context(|| format!("verifying {}", file.display()))?;
+    map.verify_free_space()
+        .with_context(|| format!("verifying {}", file.display()))?;
+    let free_space = match map.free_space() {
+        Some(fs) => format!("free space of {} voxels", fs.stats().voxel_count),
+        None => "no free space".to_string(),
+    };
     println!(
-        "{}: OK ({} sections, {} points, {} bytes)",
+        "{}: OK ({} sections, {} points, {free_space}, {} bytes)",
         file.display(),
         map.sections().len(),
         map.len(),
@@ -229,9 +285,13 @@ fn inspect(file: &Path, json: bool) -> anyhow::Result<()> {
     );
     stat("min distance", &s.min_distance_m, " m");
     stat("max distance", &s.max_distance_m, " m");
+    match &s.free_space {
+        Some(fs) => println!("free space      {}", free_space_line(fs)),
+        None => println!("free space      none"),
+    }
     for sec in &s.sections {
         println!(
-            "section {:<12} offset {:>12} length {:>12} crc32 {:#010x}",
+            "section {:<17} offset {:>12} length {:>12} crc32 {:#010x}",
             sec.name, sec.offset, sec.length, sec.crc32
         );
     }
