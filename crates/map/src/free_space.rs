@@ -225,7 +225,7 @@ impl FreeSpaceStats {
     }
 }
 
-/// A cheap hasher for Morton codes (multiplicative mixing; keys are not adversarial).
+/// A cheap hasher for Morton codes (keys come from the writer's own input, not an adversary).
 #[derive(Default)]
 struct MortonHasher(u64);
 
@@ -239,16 +239,84 @@ impl Hasher for MortonHasher {
         }
     }
     fn write_u64(&mut self, v: u64) {
-        let x = v.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-        self.0 = x ^ (x >> 29);
+        // MurmurHash3's 64-bit finaliser: every input bit reaches every output bit (hashbrown
+        // takes the bucket from the low bits and a tag from the top ones; a plain
+        // multiplicative hash leaves Morton codes clustered and probe chains long).
+        let mut x = v ^ (v >> 33);
+        x = x.wrapping_mul(0xff51_afd7_ed55_8ccd);
+        x ^= x >> 33;
+        x = x.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+        self.0 = x ^ (x >> 33);
     }
 }
 
-/// A voxel being integrated: its log-odds and the last scan that updated it.
+/// A voxel being integrated: its log-odds and the last scan that updated it (0: never).
 #[derive(Clone, Copy)]
 struct Cell {
     log_odds: f32,
     scan: u32,
+}
+
+/// Voxels per side of a brick (a power of two).
+const BRICK: u32 = 4;
+const BRICK_CELLS: usize = (BRICK * BRICK * BRICK) as usize;
+const EMPTY_BRICK: [Cell; BRICK_CELLS] = [Cell {
+    log_odds: 0.0,
+    scan: 0,
+}; BRICK_CELLS];
+
+/// The voxels being integrated, in 4 x 4 x 4 bricks allocated as rays first reach them. A ray
+/// stays in a brick for several DDA steps, so remembering the last brick saves most hash
+/// lookups, and the brick table stays small enough for the cache.
+#[derive(Default)]
+struct Bricks {
+    index: HashMap<u64, u32, BuildHasherDefault<MortonHasher>>,
+    bricks: Vec<[u32; 3]>,
+    cells: Vec<[Cell; BRICK_CELLS]>,
+    last: Option<(u64, usize)>,
+}
+
+impl Bricks {
+    fn cell_mut(&mut self, k: [u32; 3]) -> &mut Cell {
+        let b = k.map(|v| v / BRICK);
+        let code = morton_encode(b[0], b[1], b[2]);
+        let slot = match self.last {
+            Some((c, slot)) if c == code => slot,
+            _ => {
+                let next = self.cells.len();
+                let slot = *self.index.entry(code).or_insert(next as u32) as usize;
+                if slot == next {
+                    self.cells.push(EMPTY_BRICK);
+                    self.bricks.push(b);
+                }
+                self.last = Some((code, slot));
+                slot
+            }
+        };
+        let local =
+            ((k[2] % BRICK) * BRICK * BRICK + (k[1] % BRICK) * BRICK + k[0] % BRICK) as usize;
+        // `slot` indexes a brick pushed above; `local` < BRICK_CELLS.
+        &mut self.cells[slot][local]
+    }
+
+    /// Every voxel some update touched, with its coordinates.
+    fn touched(&self) -> impl Iterator<Item = ([u32; 3], Cell)> + '_ {
+        self.bricks
+            .iter()
+            .zip(&self.cells)
+            .flat_map(|(b, cells)| {
+                cells.iter().enumerate().map(move |(i, c)| {
+                    let i = i as u32;
+                    let k = [
+                        b[0] * BRICK + i % BRICK,
+                        b[1] * BRICK + (i / BRICK) % BRICK,
+                        b[2] * BRICK + i / (BRICK * BRICK),
+                    ];
+                    (k, *c)
+                })
+            })
+            .filter(|(_, c)| c.scan != 0)
+    }
 }
 
 /// The grid in voxel units: `(p - origin) / size`, in f64.
@@ -454,17 +522,9 @@ pub(crate) fn build_free_space(
     // The point's voxel (None cannot happen: the grid holds every point).
     let point_voxels: Vec<Option<[u32; 3]>> = positions.iter().map(|p| grid.voxel_of(p)).collect();
 
-    let mut cells: HashMap<u64, Cell, BuildHasherDefault<MortonHasher>> = HashMap::default();
-    let update = |cells: &mut HashMap<u64, Cell, BuildHasherDefault<MortonHasher>>,
-                  key: [u32; 3],
-                  scan: u32,
-                  delta: f32| {
-        let cell = cells
-            .entry(morton_encode(key[0], key[1], key[2]))
-            .or_insert(Cell {
-                log_odds: 0.0,
-                scan: 0,
-            });
+    let mut cells = Bricks::default();
+    let update = |cells: &mut Bricks, key: [u32; 3], scan: u32, delta: f32| {
+        let cell = cells.cell_mut(key);
         if cell.scan != scan {
             cell.scan = scan;
             cell.log_odds = (cell.log_odds + delta).clamp(LOG_ODDS_MIN, LOG_ODDS_MAX);
@@ -509,8 +569,8 @@ pub(crate) fn build_free_space(
         }
     }
     let mut voxels: Vec<FreeSpaceVoxel> = cells
-        .into_iter()
-        .map(|(m, c)| FreeSpaceVoxel::new(m, quantize(c.log_odds)))
+        .touched()
+        .map(|(k, c)| FreeSpaceVoxel::new(morton_encode(k[0], k[1], k[2]), quantize(c.log_odds)))
         .collect();
     voxels.sort_unstable_by_key(FreeSpaceVoxel::morton);
     let free_count = voxels
