@@ -45,6 +45,10 @@ const DENSE_CELLS_PER_POINT: usize = 4;
 /// Constant allowance of dense cells regardless of the point count.
 const DENSE_CELLS_BASE: usize = 4096;
 
+/// Largest number of neighbour rows a point's search walks: 3^(D-1) for the largest supported
+/// dimension, 3.
+const MAX_ROWS: usize = 9;
+
 /// A point DBSCAN can cluster: `D` coordinates, read as `f64`.
 pub trait Point<const D: usize>: Copy {
     /// The coordinates, exactly converted to `f64`.
@@ -196,7 +200,8 @@ impl<const D: usize> Default for Dbscan<D> {
 }
 
 impl<const D: usize> Dbscan<D> {
-    /// A runner with empty scratch buffers.
+    /// A runner with empty scratch buffers. `D` must be 1, 2 or 3 ([`Dbscan::run`] does not
+    /// compile for others).
     pub fn new() -> Self {
         Self::default()
     }
@@ -208,6 +213,7 @@ impl<const D: usize> Dbscan<D> {
         params: &DbscanParams,
         out: &mut Clustering,
     ) -> Result<(), DbscanError> {
+        const { assert!(D >= 1 && D <= 3, "DBSCAN supports 1 to 3 dimensions") };
         let eps = params.eps;
         if !(eps.is_finite() && eps > 0.0) {
             return Err(DbscanError::InvalidEps { eps });
@@ -391,9 +397,22 @@ impl<const D: usize> Dbscan<D> {
             lo[axis] = u64::from(c[axis]).saturating_sub(1);
             hi[axis] = (u64::from(c[axis]) + 1).min(self.dims[axis] - 1);
         }
-        let mut at = lo;
-        loop {
-            let base: u64 = (1..D).map(|a| at[a] * self.strides[a]).sum();
+        // The key offsets of those ranges (at most 3^(D-1) = 9 for D <= 3).
+        let mut bases = [0u64; MAX_ROWS];
+        let mut rows = 1;
+        for axis in 1..D {
+            let mut next = [0u64; MAX_ROWS];
+            let mut k = 0;
+            for v in lo[axis]..=hi[axis] {
+                for &b in &bases[..rows] {
+                    next[k] = b + v * self.strides[axis];
+                    k += 1;
+                }
+            }
+            bases = next;
+            rows = k;
+        }
+        for &base in &bases[..rows] {
             let first = base + x_lo;
             let last = base + x_hi;
             let range = match &self.cells {
@@ -418,19 +437,6 @@ impl<const D: usize> Dbscan<D> {
                 if d_sq <= eps_sq {
                     f(j);
                 }
-            }
-            // Next combination of the axes 1.. (odometer order).
-            let mut axis = 1;
-            loop {
-                if axis >= D {
-                    return;
-                }
-                if at[axis] < hi[axis] {
-                    at[axis] += 1;
-                    break;
-                }
-                at[axis] = lo[axis];
-                axis += 1;
             }
         }
     }
