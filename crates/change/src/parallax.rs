@@ -20,6 +20,7 @@
 
 use mapdelta_dbscan::{dbscan, DbscanParams};
 use mapdelta_geom::camera::Camera;
+use mapdelta_map::{FreeSpace, Occupancy};
 use mapdelta_types::PixelBox;
 use nalgebra::{Matrix3, Vector2, Vector3};
 
@@ -72,6 +73,10 @@ pub struct ParallaxConfig {
     pub ground_percentile: f64,
     /// Object boxes overlapping by more than this IoU are merged.
     pub merge_iou: f32,
+    /// When the map has a free-space map, a seed must also lie in space the mapping cameras
+    /// saw through ([`Occupancy::Free`]): existing structure that merely failed to match lies
+    /// on or behind a mapped surface, or where no mapping ray went (`docs/change-score.md`).
+    pub require_free_space: bool,
 }
 
 impl Default for ParallaxConfig {
@@ -95,6 +100,7 @@ impl Default for ParallaxConfig {
             ground_radius_m: 0.5,
             ground_percentile: 0.2,
             merge_iou: 0.2,
+            require_free_space: true,
         }
     }
 }
@@ -434,6 +440,7 @@ fn visible_surface(projected: &[ProjectedPoint], cfg: &ParallaxConfig) -> Vec<us
 /// `ProjectedPoint::map_index`) are `map_positions_enu_m`; its depths give the surface.
 pub fn find_objects(
     map_positions_enu_m: &[[f32; 3]],
+    free_space: Option<&FreeSpace<'_>>,
     camera: &Camera,
     view: &View,
     projected: &[ProjectedPoint],
@@ -508,6 +515,13 @@ pub fn find_objects(
         .triangulated
         .iter()
         .filter(|t| t.depth_ratio > cfg.front_ratio_min && t.depth_ratio < cfg.front_ratio_max)
+        .filter(|t| match (cfg.require_free_space, free_space) {
+            (true, Some(fs)) => {
+                let p = t.point_world_m;
+                fs.occupancy_at([p[0] as f32, p[1] as f32, p[2] as f32]) == Occupancy::Free
+            }
+            _ => true,
+        })
         .collect();
     let positions: Vec<Vector3<f64>> = seeds
         .iter()
@@ -926,6 +940,7 @@ mod tests {
         let (b, _) = view_of(&s, &cam, pose_b);
         let r = find_objects(
             &s.map,
+            None,
             &cam,
             &a,
             &projected,
@@ -989,6 +1004,7 @@ mod tests {
         let (a, projected) = view_of(&s, &cam, pose);
         let r = find_objects(
             &s.map,
+            None,
             &cam,
             &a,
             &projected,

@@ -1,5 +1,6 @@
 //! Builds a map with a free-space map from a COLMAP model and times it and its queries:
-//! `cargo run --release -p mapdelta-map --example free_space_bench -- SPARSE DATABASE LAT,LON,H [VOXEL_M]`.
+//! `BIN SPARSE DATABASE LAT,LON,H [VOXEL_M]`, BIN built by
+//! `cargo bench --no-run -p mapdelta-map --bench free_space_bench`.
 //! Prints the build time of each stage, the section sizes with and without free space, and
 //! the cost of `occupancy_at` and `segment_occupancy` on random places near the map.
 

@@ -96,8 +96,10 @@ impl ParallaxWindow {
             }
         }
         if let Some(cfg) = &det.parallax {
+            let free_space = det.map.free_space();
             match find_objects(
                 det.map.positions_enu_m(),
+                free_space.as_ref(),
                 &det.camera,
                 &view,
                 &projection,
