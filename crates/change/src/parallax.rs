@@ -523,10 +523,6 @@ pub fn find_objects(
             _ => true,
         })
         .collect();
-    let positions: Vec<Vector3<f64>> = seeds
-        .iter()
-        .map(|s| Vector3::from(s.point_world_m))
-        .collect();
     let seed_points: Vec<[f64; 3]> = seeds.iter().map(|s| s.point_world_m).collect();
     let clustering = dbscan(
         &seed_points,
@@ -559,7 +555,7 @@ pub fn find_objects(
         let mut hi = Vector3::repeat(f64::NEG_INFINITY);
         let mut centre = Vector3::zeros();
         for &k in &members {
-            let p = positions[k];
+            let p = Vector3::from(seed_points[k]);
             lo = lo.inf(&p);
             hi = hi.sup(&p);
             centre += p;
