@@ -77,6 +77,14 @@ pub struct ParallaxConfig {
     /// saw through ([`Occupancy::Free`]): existing structure that merely failed to match lies
     /// on or behind a mapped surface, or where no mapping ray went (`docs/change-score.md`).
     pub require_free_space: bool,
+    /// With the free-space test: the space behind a seed, along the viewing ray for this
+    /// distance (metres), must also have been seen empty (at least `free_behind_share` of
+    /// it). A new object's surface has the object's inside behind it, which the mapping
+    /// cameras saw through; an existing surface, mapped or not, has solid matter or unseen
+    /// space behind it. 0 tests the seed's own voxel only.
+    pub free_behind_m: f64,
+    /// Share of the segment behind a seed that must lie in free voxels, in [0, 1].
+    pub free_behind_share: f32,
 }
 
 impl Default for ParallaxConfig {
@@ -101,6 +109,8 @@ impl Default for ParallaxConfig {
             ground_percentile: 0.2,
             merge_iou: 0.2,
             require_free_space: true,
+            free_behind_m: 0.1,
+            free_behind_share: 0.75,
         }
     }
 }
@@ -154,6 +164,10 @@ impl ParallaxConfig {
             ),
             ("ParallaxConfig::ground_percentile", self.ground_percentile),
             ("ParallaxConfig::merge_iou", f64::from(self.merge_iou)),
+            (
+                "ParallaxConfig::free_behind_share",
+                f64::from(self.free_behind_share),
+            ),
         ];
         for (field, v) in unit {
             if !(0.0..=1.0).contains(&v) {
@@ -182,6 +196,13 @@ impl ParallaxConfig {
             return bad(
                 "ParallaxConfig::min_baseline_m",
                 self.min_baseline_m.to_string(),
+                "must be finite and >= 0",
+            );
+        }
+        if !(self.free_behind_m.is_finite() && self.free_behind_m >= 0.0) {
+            return bad(
+                "ParallaxConfig::free_behind_m",
+                self.free_behind_m.to_string(),
                 "must be finite and >= 0",
             );
         }
@@ -295,6 +316,11 @@ pub struct ObjectRegion {
     pub seeds: usize,
     /// Their frame feature indices, ascending.
     pub feature_indices: Vec<u32>,
+    /// Their triangulated positions, world (ENU) metres (in cluster order, not aligned with
+    /// `feature_indices`).
+    pub seed_points_world_m: Vec<[f64; 3]>,
+    /// Height of the surface the object stands on (the box's bottom), world metres.
+    pub support_height_m: f64,
     /// Share of the triangulated features inside the box that lie in front of the map, in
     /// [0, 1].
     pub score: f32,
@@ -516,10 +542,7 @@ pub fn find_objects(
         .iter()
         .filter(|t| t.depth_ratio > cfg.front_ratio_min && t.depth_ratio < cfg.front_ratio_max)
         .filter(|t| match (cfg.require_free_space, free_space) {
-            (true, Some(fs)) => {
-                let p = t.point_world_m;
-                fs.occupancy_at([p[0] as f32, p[1] as f32, p[2] as f32]) == Occupancy::Free
-            }
+            (true, Some(fs)) => seen_empty(fs, view.center_world_m, t.point_world_m, cfg),
             _ => true,
         })
         .collect();
@@ -561,19 +584,7 @@ pub fn find_objects(
             centre += p;
         }
         centre /= members.len() as f64;
-        let mut heights: Vec<f64> = ground_points
-            .iter()
-            .filter(|g| {
-                let (dx, dy) = (f64::from(g[0]) - centre.x, f64::from(g[1]) - centre.y);
-                dx * dx + dy * dy < cfg.ground_radius_m * cfg.ground_radius_m
-            })
-            .map(|g| f64::from(g[2]))
-            .collect();
-        let ground = if heights.len() > 3 {
-            percentile(&mut heights, cfg.ground_percentile).unwrap_or(lo.z)
-        } else {
-            lo.z
-        };
+        let ground = support_height(&ground_points, &lo, &hi, &centre, cfg);
         lo.z = lo.z.min(ground);
         let mut bbox = [
             f32::INFINITY,
@@ -609,6 +620,8 @@ pub fn find_objects(
         objects.push(ObjectRegion {
             bbox_px: bbox,
             seeds: members.len(),
+            seed_points_world_m: members.iter().map(|&k| seed_points[k]).collect(),
+            support_height_m: ground,
             feature_indices,
             score: 0.0,
             center_world_m: [centre.x, centre.y, centre.z],
@@ -634,6 +647,31 @@ pub fn find_objects(
     objects.sort_by_key(|o| std::cmp::Reverse(o.seeds));
     result.objects = objects;
     Ok(result)
+}
+
+/// Whether the mapping cameras saw `point` (and, with [`ParallaxConfig::free_behind_m`], the
+/// space behind it as seen from `camera_center`) empty.
+fn seen_empty(
+    fs: &FreeSpace<'_>,
+    camera_center: Vector3<f64>,
+    point: [f64; 3],
+    cfg: &ParallaxConfig,
+) -> bool {
+    let p = Vector3::from(point);
+    let as_f32 = |v: Vector3<f64>| [v.x as f32, v.y as f32, v.z as f32];
+    if fs.occupancy_at(as_f32(p)) != Occupancy::Free {
+        return false;
+    }
+    if cfg.free_behind_m <= 0.0 {
+        return true;
+    }
+    let dir = p - camera_center;
+    let norm = dir.norm();
+    if !(norm.is_finite() && norm > 0.0) {
+        return false;
+    }
+    let behind = p + dir * (cfg.free_behind_m / norm);
+    fs.segment_occupancy(as_f32(p), as_f32(behind)).free >= cfg.free_behind_share
 }
 
 /// Intersection over union of two `[x_min, y_min, x_max, y_max]` boxes ([`PixelBox::iou`]; 0
@@ -675,8 +713,56 @@ fn merge_overlapping(mut objects: Vec<ObjectRegion>, min_iou: f32) -> Vec<Object
             a.bbox_px[3].max(b.bbox_px[3]),
         ];
         a.seeds += b.seeds;
+        a.support_height_m = a.support_height_m.min(b.support_height_m);
+        a.seed_points_world_m.extend(b.seed_points_world_m);
         a.feature_indices.extend(b.feature_indices);
         a.feature_indices.sort_unstable();
+    }
+}
+
+/// Height of the surface under a cluster of seeds whose 3D box is `lo..hi` (mean `centre`):
+/// the map points inside the seeds' horizontal footprint and below their lowest seed (by at
+/// most `ground_radius_m`) are what the object stands on, the crate under a box as much as
+/// the ground; the highest of them (the `1 - ground_percentile` quantile, against stray
+/// points) is the support. With fewer than four such points, the `ground_percentile` of the
+/// heights of the map points within `ground_radius_m` of the centre; with fewer than four of
+/// those, the lowest seed.
+fn support_height(
+    map_points: &[[f32; 3]],
+    lo: &Vector3<f64>,
+    hi: &Vector3<f64>,
+    centre: &Vector3<f64>,
+    cfg: &ParallaxConfig,
+) -> f64 {
+    let mut under: Vec<f64> = map_points
+        .iter()
+        .map(|g| g.map(f64::from))
+        .filter(|g| {
+            (lo.x..=hi.x).contains(&g[0])
+                && (lo.y..=hi.y).contains(&g[1])
+                && g[2] < lo.z
+                && g[2] > lo.z - cfg.ground_radius_m
+        })
+        .map(|g| g[2])
+        .collect();
+    if under.len() > 3 {
+        if let Some(h) = percentile(&mut under, 1.0 - cfg.ground_percentile) {
+            return h;
+        }
+    }
+    let r_sq = cfg.ground_radius_m * cfg.ground_radius_m;
+    let mut heights: Vec<f64> = map_points
+        .iter()
+        .filter(|g| {
+            let (dx, dy) = (f64::from(g[0]) - centre.x, f64::from(g[1]) - centre.y);
+            dx * dx + dy * dy < r_sq
+        })
+        .map(|g| f64::from(g[2]))
+        .collect();
+    if heights.len() > 3 {
+        percentile(&mut heights, cfg.ground_percentile).unwrap_or(lo.z)
+    } else {
+        lo.z
     }
 }
 
@@ -983,6 +1069,78 @@ mod tests {
             .filter(|t| (t.depth_ratio - 1.0).abs() < 0.05)
             .count();
         assert!(on_surface > 100, "{on_surface}");
+    }
+
+    /// A mapped crate (0.8 m square, 0.4 m tall, its top and sides in the map) with a new
+    /// 0.3 m cube standing on it: the object's box must reach down to the crate's top, not to
+    /// the ground beside the crate (lot_e's box on a crate).
+    #[test]
+    fn a_box_on_a_mapped_crate_stands_on_the_crate() {
+        let mut s = scene(false);
+        let mut rng = Lcg(11);
+        for i in 0..17 {
+            for j in 0..17 {
+                let (x, y) = (0.1 + 0.05 * i as f32, 0.1 + 0.05 * j as f32);
+                s.map.push([x, y, 0.4]);
+            }
+            for k in 0..8 {
+                let (t, z) = (0.1 + 0.05 * i as f32, 0.05 * k as f32);
+                s.map.push([t, 0.1, z]);
+                s.map.push([0.1, t, z]);
+            }
+        }
+        let descriptor = |rng: &mut Lcg| {
+            let mut d = [0u8; 128];
+            for v in d.iter_mut() {
+                *v = (rng.next() * 60.0) as u8;
+            }
+            d
+        };
+        for _ in 0..40 {
+            let (u, v) = (rng.next() * 0.3 - 0.15, rng.next() * 0.3 - 0.15);
+            let p = match (rng.next() * 3.0) as u32 {
+                0 => Vector3::new(0.5 + u, 0.5 + v, 0.7),
+                1 => Vector3::new(0.5 + u, 0.35, 0.55 + v),
+                _ => Vector3::new(0.35, 0.5 + u, 0.55 + v),
+            };
+            s.features.push((p, descriptor(&mut rng)));
+        }
+        let cam = camera();
+        let target = Vector3::new(0.5, 0.5, 0.3);
+        let pose_a = look_at(Vector3::new(0.5, -2.5, 2.8), target);
+        let pose_b = look_at(Vector3::new(1.4, -2.3, 2.8), target);
+        let (a, projected) = view_of(&s, &cam, pose_a);
+        let (b, _) = view_of(&s, &cam, pose_b);
+        let r = find_objects(
+            &s.map,
+            None,
+            &cam,
+            &a,
+            &projected,
+            &[&b],
+            &ParallaxConfig::default(),
+        )
+        .expect("valid config");
+        assert_eq!(r.objects.len(), 1, "{:?}", r.objects);
+        let o = &r.objects[0];
+        assert!((o.support_height_m - 0.4).abs() < 0.03, "{o:?}");
+        assert_eq!(o.seed_points_world_m.len(), o.seeds);
+        assert!((o.size_m[2] - 0.3).abs() < 0.06, "{o:?}");
+        // The box's bottom edge is the cube's foot on the crate, well above the ground's.
+        let r_cw = pose_a.rotation_matrix();
+        let foot = cam
+            .project(&(r_cw * Vector3::new(0.35, 0.35, 0.4) + pose_a.translation))
+            .expect("in view");
+        let ground = cam
+            .project(&(r_cw * Vector3::new(0.35, 0.35, 0.0) + pose_a.translation))
+            .expect("in view");
+        assert!(
+            (o.bbox_px[3] - foot.y as f32).abs() < 15.0 && (o.bbox_px[3] as f64) < ground.y - 30.0,
+            "bottom {} foot {} ground {}",
+            o.bbox_px[3],
+            foot.y,
+            ground.y
+        );
     }
 
     #[test]
