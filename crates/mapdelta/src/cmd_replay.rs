@@ -7,10 +7,10 @@ use std::sync::Arc;
 use anyhow::Context as _;
 use mapdelta_map::Map;
 use mapdelta_mav::RigConfig;
-use mapdelta_pipeline::eval::{score, GroundTruth};
+use mapdelta_pipeline::eval::{score, score_changes, GroundTruth};
 use mapdelta_pipeline::labels::LabellerSetup;
 use mapdelta_pipeline::runner::{replay_flight, PipelineParts, RunStats, Speed};
-use mapdelta_pipeline::sink::{read_detections, JsonlSink};
+use mapdelta_pipeline::sink::{read_records, ChangeRecord, JsonlSink};
 use mapdelta_pipeline::{Detector, FlightDir, PipelineConfig};
 
 /// Arguments of `mapdelta replay`.
@@ -95,6 +95,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ))
         .with_context(|| format!("replaying {}", args.flight.display()))?;
     println!("{summary}");
+    let (dets, changes) = read_records(&args.out).context("reading the detections back")?;
+    let finals: Vec<&ChangeRecord> = changes.iter().filter(|c| c.change.is_final).collect();
+    print_scene_summary(&finals);
 
     let speed = match args.speed {
         Speed::Max => "max".to_string(),
@@ -115,9 +118,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.eval {
         let gt_path = args.flight.join("ground_truth.json");
         let gt = GroundTruth::from_file(&gt_path).context("reading the ground truth")?;
-        let dets = read_detections(&args.out).context("reading the detections back")?;
         let s = score(&gt, &dets, 0.5);
         println!("score (IoU >= 0.5): {s}");
+        let c = score_changes(&gt, &changes, 0.5);
+        println!("changes against the ground truth (tracks within 0.5 m):\n{c}");
+        json["changes_score"] = serde_json::to_value(&c)?;
         json["score"] = serde_json::json!({
             "precision": s.precision(),
             "recall": s.recall(),
@@ -131,9 +136,45 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "frames": s.frames,
         });
     }
+    json["changes"] = serde_json::to_value(&finals)?;
     if let Some(p) = &args.summary_json {
         std::fs::write(p, serde_json::to_string_pretty(&json)?)
             .with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
+}
+
+/// What changed on the site, at a glance: one line per final change track.
+fn print_scene_summary(finals: &[&ChangeRecord]) {
+    println!("changes found: {}", finals.len());
+    for c in finals {
+        let c = &c.change;
+        let p = c.position_enu_m;
+        let action = c
+            .map_update
+            .as_ref()
+            .and_then(|m| m.get("action"))
+            .and_then(|a| a.as_str())
+            .unwrap_or("undecided");
+        println!(
+            "  track {}: ENU [{:.2}, {:.2}, {:.2}] m  ({:.7}, {:.7}, {:.2} m)  sigma {:.3} m  \
+             size [{:.2}, {:.2}, {:.2}] m  frames {} ({}-{})  label {}  map update: {}",
+            c.track_id,
+            p[0],
+            p[1],
+            p[2],
+            c.lat_deg,
+            c.lon_deg,
+            c.h_ellipsoid_m,
+            c.sigma_m,
+            c.extent_m[0],
+            c.extent_m[1],
+            c.extent_m[2],
+            c.frames_observed,
+            c.first_frame,
+            c.last_frame,
+            c.label.as_deref().unwrap_or("-"),
+            action,
+        );
+    }
 }

@@ -10,7 +10,7 @@
 
 use std::path::Path;
 
-use mapdelta_change::{ChangeError, ParallaxConfig, RegionConfig};
+use mapdelta_change::{ChangeError, ParallaxConfig, RegionConfig, TrackConfig};
 pub use mapdelta_config::ConfigFileError;
 use mapdelta_config::InvalidKey;
 use mapdelta_detect::{DetectError, FrameConfig};
@@ -82,6 +82,8 @@ pub struct ChangeSection {
     pub regions: RegionConfig,
     /// The multi-view test's parameters.
     pub parallax: ParallaxConfig,
+    /// The change tracks over a flight (one per physical change, fused 3D centre).
+    pub track: TrackConfig,
 }
 
 impl Default for ChangeSection {
@@ -91,6 +93,7 @@ impl Default for ChangeSection {
             max_neighbour_gap_us: 10_000_000,
             regions: RegionConfig::default(),
             parallax: ParallaxConfig::default(),
+            track: TrackConfig::default(),
         }
     }
 }
@@ -230,6 +233,10 @@ impl PipelineConfig {
             .parallax
             .validate()
             .map_err(|e| change_key("change.parallax", &e))?;
+        self.change
+            .track
+            .validate()
+            .map_err(|e| change_key("change.track", &e))?;
         Ok(())
     }
 }

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use mapdelta_types::PixelBox;
 use serde::{Deserialize, Serialize};
 
-use crate::sink::DetectionRecord;
+use crate::sink::{ChangeRecord, DetectionRecord};
 
 /// The fields of `ground_truth.json` the evaluation needs (others are ignored).
 #[derive(Debug, Clone, Deserialize)]
@@ -24,6 +24,21 @@ pub struct GroundTruth {
     pub flight: String,
     /// Frames.
     pub frames: Vec<GtFrame>,
+    /// The flight's change objects with their 3D centres (absent in older files).
+    #[serde(default)]
+    pub objects: Vec<GtChange>,
+}
+
+/// One change object of the flight (`objects[]`).
+#[derive(Debug, Clone, Deserialize)]
+pub struct GtChange {
+    /// Object id (the `id` of its per-frame boxes).
+    pub id: u32,
+    /// Name.
+    #[serde(default)]
+    pub name: String,
+    /// Centre, ENU metres.
+    pub center_enu: [f64; 3],
 }
 
 /// One ground-truth frame.
@@ -292,12 +307,104 @@ pub fn score(gt: &GroundTruth, detections: &[DetectionRecord], min_iou: f64) -> 
     out
 }
 
+/// How one ground-truth change object was tracked.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ChangeScore {
+    /// Object id.
+    pub id: u32,
+    /// Object name.
+    pub name: String,
+    /// Final tracks assigned to it (nearest object within the gate).
+    pub tracks: u32,
+    /// Distance from its centre to the nearest of those tracks' fused centres, metres.
+    pub error_m: Option<f64>,
+    /// That track's reported sigma, metres.
+    pub sigma_m: Option<f64>,
+}
+
+/// Per-change scores of a flight's final change records.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct ChangesScore {
+    /// One per ground-truth object.
+    pub objects: Vec<ChangeScore>,
+    /// Final tracks further than the gate from every object.
+    pub spurious_tracks: u32,
+}
+
+/// Scores the final change records (`final: true`) against the flight's objects: each track
+/// goes to the nearest object centre within `gate_m` (else it is spurious); an object wants
+/// exactly one track, whose centre error is reported.
+pub fn score_changes(gt: &GroundTruth, changes: &[ChangeRecord], gate_m: f64) -> ChangesScore {
+    let mut out = ChangesScore {
+        objects: gt
+            .objects
+            .iter()
+            .map(|o| ChangeScore {
+                id: o.id,
+                name: o.name.clone(),
+                tracks: 0,
+                error_m: None,
+                sigma_m: None,
+            })
+            .collect(),
+        spurious_tracks: 0,
+    };
+    for c in changes.iter().filter(|c| c.change.is_final) {
+        let p = c.change.position_enu_m;
+        let nearest = gt
+            .objects
+            .iter()
+            .enumerate()
+            .map(|(i, o)| {
+                let d = (0..3)
+                    .map(|k| (p[k] - o.center_enu[k]).powi(2))
+                    .sum::<f64>()
+                    .sqrt();
+                (i, d)
+            })
+            .filter(|(_, d)| d.is_finite() && *d <= gate_m)
+            .min_by(|a, b| a.1.total_cmp(&b.1));
+        match nearest.and_then(|(i, d)| out.objects.get_mut(i).map(|o| (o, d))) {
+            Some((o, d)) => {
+                o.tracks += 1;
+                if o.error_m.is_none_or(|e| d < e) {
+                    o.error_m = Some(d);
+                    o.sigma_m = Some(c.change.sigma_m);
+                }
+            }
+            None => out.spurious_tracks += 1,
+        }
+    }
+    out
+}
+
+impl std::fmt::Display for ChangesScore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for o in &self.objects {
+            match o.error_m {
+                Some(e) => writeln!(
+                    f,
+                    "  object {} {}: {} track(s), centre error {:.3} m (sigma {:.3} m)",
+                    o.id,
+                    o.name,
+                    o.tracks,
+                    e,
+                    o.sigma_m.unwrap_or(f64::NAN)
+                )?,
+                None => writeln!(f, "  object {} {}: not tracked", o.id, o.name)?,
+            }
+        }
+        write!(f, "  spurious tracks: {}", self.spurious_tracks)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn det(frame: u32, bbox: [f32; 4]) -> DetectionRecord {
         DetectionRecord {
+            kind: "detection".into(),
             frame,
             time_usec: 0,
             time_base: String::new(),
@@ -396,5 +503,51 @@ mod tests {
         let s = score(&g, &[], 0.5);
         assert_eq!(s.change_frames(), 11);
         assert_eq!(s.change_free_frames(), 1);
+    }
+
+    fn change(track_id: u32, p: [f64; 3], is_final: bool) -> ChangeRecord {
+        ChangeRecord {
+            kind: "change".into(),
+            frame: 9,
+            change: crate::sink::ChangeOut {
+                track_id,
+                position_enu_m: p,
+                lat_deg: 0.0,
+                lon_deg: 0.0,
+                h_ellipsoid_m: 0.0,
+                sigma_m: 0.03,
+                extent_m: [0.2; 3],
+                frames_observed: 3,
+                first_frame: 1,
+                last_frame: 9,
+                label: None,
+                label_confidence: None,
+                map_update: None,
+                is_final,
+            },
+        }
+    }
+
+    #[test]
+    fn changes_score_counts_tracks_per_object_and_spurious_ones() {
+        let gt: GroundTruth = serde_json::from_str(
+            r#"{"frames": [], "objects": [
+                {"id": 1, "name": "box", "center_enu": [1.0, 0.0, 0.1]},
+                {"id": 2, "name": "ball", "center_enu": [-2.0, 0.0, 0.1]}]}"#,
+        )
+        .expect("gt");
+        let changes = [
+            change(0, [1.03, 0.04, 0.1], true),
+            change(1, [1.2, 0.0, 0.1], true),
+            change(2, [5.0, 5.0, 0.0], true),
+            change(3, [-2.0, 0.0, 0.1], false),
+        ];
+        let s = score_changes(&gt, &changes, 0.5);
+        assert_eq!(s.objects[0].tracks, 2);
+        assert!((s.objects[0].error_m.expect("tracked") - 0.05).abs() < 1e-9);
+        assert_eq!(s.objects[1].tracks, 0, "only final records count");
+        assert_eq!(s.objects[1].error_m, None);
+        assert_eq!(s.spurious_tracks, 1);
+        assert!(s.to_string().contains("not tracked"), "{s}");
     }
 }

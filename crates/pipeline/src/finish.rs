@@ -1,17 +1,25 @@
-//! The ordered stage after compute: multi-view test -> classify -> annotate (draw boxes).
+//! The ordered stage after compute: multi-view test -> change tracks -> classify -> change
+//! records -> annotate (draw boxes).
 //!
 //! Invariants: frames enter in the order the compute workers took them from the mailbox
 //! ([`Reorder`] restores it when several workers finish out of order), so the multi-view
 //! window's neighbours and the change tracks do not depend on the number of workers; every
-//! frame that enters leaves exactly once, with its final regions classified and, when
-//! annotating, its image with the boxes drawn (written by the image sink, not here).
+//! frame that enters leaves exactly once, with its final regions tracked and classified, the
+//! change tracks it updated as [`ChangeOut`]s (the last frame of a stream carries every track,
+//! final) and, when annotating, its image with the boxes drawn (written by the image sink,
+//! not here).
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+use mapdelta_change::{ChangeTracker, Observation, TrackConfig, TrackEstimate};
+use mapdelta_geom::geodesy::LocalTangentFrame;
+use nalgebra::Vector3;
+
 use crate::counters::Stage;
 use crate::labels::Labeller;
 use crate::multiview::ParallaxWindow;
+use crate::sink::{ChangeOut, FrameResult};
 use crate::stages::{draw_boxes, Detector, FrameWithImage};
 use crate::worker::Computed;
 
@@ -21,19 +29,30 @@ use crate::worker::Computed;
 pub struct Finisher<D: AsRef<[u8]>> {
     det: Arc<Detector<D>>,
     window: ParallaxWindow,
+    tracker: ChangeTracker,
+    enu: LocalTangentFrame,
     labeller: Option<Labeller>,
     annotate: bool,
 }
 
 impl<D: AsRef<[u8]>> Finisher<D> {
-    /// Classifies with `labeller` (if any); draws the boxes when `annotate`.
-    pub fn new(det: Arc<Detector<D>>, labeller: Option<Labeller>, annotate: bool) -> Self {
-        Self {
+    /// Tracks changes with `tracks` (checked: [`TrackConfig::validate`]), classifies with
+    /// `labeller` (if any); draws the boxes when `annotate`.
+    pub fn new(
+        det: Arc<Detector<D>>,
+        tracks: TrackConfig,
+        labeller: Option<Labeller>,
+        annotate: bool,
+    ) -> Result<Self, mapdelta_change::ChangeError> {
+        let enu = LocalTangentFrame::new(det.map.origin());
+        Ok(Self {
             det,
             window: ParallaxWindow::default(),
+            tracker: ChangeTracker::new(tracks)?,
+            enu,
             labeller,
             annotate,
-        }
+        })
     }
 
     /// The next computed frame, in processing order; returns the frame that is complete now
@@ -46,23 +65,94 @@ impl<D: AsRef<[u8]>> Finisher<D> {
         complete.map(|f| self.label_and_annotate(f))
     }
 
-    /// End of stream: the frame still waiting in the multi-view window.
+    /// End of stream: the frame still waiting in the multi-view window, carrying every
+    /// change track's final estimate.
     pub fn flush(&mut self) -> Option<FrameWithImage> {
         let last = self.window.flush(&self.det)?;
-        Some(self.label_and_annotate(last))
+        let mut last = self.label_and_annotate(last);
+        last.result.changes = self
+            .tracker
+            .tracks()
+            .filter(|t| t.frames_observed > 0)
+            .map(|t| self.change_out(t, true))
+            .collect();
+        Some(last)
     }
 
-    /// Classifies the final regions and draws them; the image goes on only when annotating.
+    /// Puts the regions with 3D seeds into change tracks (sets `track_id`); returns the
+    /// tracks this frame updated.
+    fn track(&mut self, result: &mut FrameResult) -> Vec<u32> {
+        let with_seeds: Vec<usize> = (0..result.regions.len())
+            .filter(|&i| !result.regions[i].seed_points_world_m.is_empty())
+            .collect();
+        let observations: Vec<Observation<'_>> = with_seeds
+            .iter()
+            .map(|&i| {
+                let r = &result.regions[i];
+                Observation {
+                    seeds_world_m: &r.seed_points_world_m,
+                    support_height_m: r.support_height_m.unwrap_or(f64::NAN),
+                }
+            })
+            .collect();
+        let ids = self.tracker.observe(result.seq, &observations);
+        let mut touched = Vec::new();
+        for (&i, id) in with_seeds.iter().zip(ids) {
+            if let Some(r) = result.regions.get_mut(i) {
+                r.track_id = id;
+            }
+            if let Some(id) = id {
+                if !touched.contains(&id) {
+                    touched.push(id);
+                }
+            }
+        }
+        touched
+    }
+
+    fn change_out(&self, t: &TrackEstimate, is_final: bool) -> ChangeOut {
+        let p = t.position_enu_m;
+        let g = self.enu.geodetic_from_enu(&Vector3::new(p[0], p[1], p[2]));
+        let label = self
+            .labeller
+            .as_ref()
+            .and_then(|l| l.track_label(t.track_id));
+        ChangeOut {
+            track_id: t.track_id,
+            position_enu_m: p,
+            lat_deg: g.lat_deg,
+            lon_deg: g.lon_deg,
+            h_ellipsoid_m: g.h_ellipsoid_m,
+            sigma_m: t.sigma_m,
+            extent_m: t.extent_m,
+            frames_observed: t.frames_observed,
+            first_frame: t.first_frame,
+            last_frame: t.last_frame,
+            label: label.as_ref().and_then(|l| l.label.clone()),
+            label_confidence: label.as_ref().and_then(|l| l.label_confidence),
+            map_update: label.and_then(|l| serde_json::to_value(l.map_update).ok()),
+            is_final,
+        }
+    }
+
+    /// Tracks and classifies the final regions, adds the updated tracks' change records and
+    /// draws the boxes; the image goes on only when annotating.
     fn label_and_annotate(&mut self, frame: FrameWithImage) -> FrameWithImage {
         let FrameWithImage {
             mut result,
             rgb: image,
         } = frame;
+        let touched = self.track(&mut result);
         if let (Some(l), Some(rgb)) = (self.labeller.as_mut(), image.as_ref()) {
             result
                 .times
                 .time(Stage::Classify, || l.label(rgb, &mut result.regions));
         }
+        result.changes = touched
+            .iter()
+            .filter_map(|&id| self.tracker.get(id))
+            .map(|t| self.change_out(t, false))
+            .collect();
         let annotated = match image {
             Some(mut rgb) if self.annotate => {
                 let boxes: Vec<[f32; 4]> = result.regions.iter().map(|r| r.bbox_px).collect();

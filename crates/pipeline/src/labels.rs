@@ -1,13 +1,13 @@
 //! The classify stage: each change region's crop goes through the ImageNet classifier
-//! (`mapdelta-classify`, tract), the region joins a change track (same object over frames, by
-//! its 3D position when the multi-view test gave one), and the map-update policy decides on
-//! the track's accumulated evidence.
+//! (`mapdelta-classify`, tract), its classification joins the evidence of the region's change
+//! track (set before this stage by the change tracker, `mapdelta_change::track`), and the
+//! map-update policy decides on the track's accumulated evidence.
 //!
 //! Invariants: the model and the policy are loaded and checked when the pipeline starts (a
 //! missing or wrong model is an error then, not at the first frame); one [`Labeller`] is
 //! owned by the ordered stage after compute (`crate::finish`), so the change tracks see every
-//! frame in processing order whatever the number of compute workers; a region without a 3D
-//! position starts a track of its own (it cannot be recognised again).
+//! frame in processing order whatever the number of compute workers; a region without a track
+//! (no 3D position) is decided on its own frame's evidence only.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -32,8 +32,6 @@ pub struct ClassifySection {
     /// Map-update policy (`config/map_update_policy.toml` shape); relative to the pipeline
     /// config's folder. Absent: the checkout's `config/map_update_policy.toml`.
     pub policy: Option<PathBuf>,
-    /// Regions whose 3D positions are closer than this belong to the same change track, metres.
-    pub track_radius_m: f64,
 }
 
 impl Default for ClassifySection {
@@ -42,7 +40,6 @@ impl Default for ClassifySection {
             enabled: true,
             classifier: None,
             policy: None,
-            track_radius_m: 0.5,
         }
     }
 }
@@ -53,14 +50,6 @@ pub enum LabelError {
     /// The classifier config, model, labels or policy were refused.
     #[error(transparent)]
     Classify(#[from] mapdelta_classify::ClassifyError),
-    /// A bad value in `[classify]`.
-    #[error("[classify] {field}: {reason}")]
-    Invalid {
-        /// The key.
-        field: &'static str,
-        /// What is wrong.
-        reason: String,
-    },
 }
 
 /// What a [`Labeller`] is built from: the checked classifier config and the compiled
@@ -70,7 +59,6 @@ pub enum LabelError {
 pub struct LabellerSetup {
     config: ClassifierConfig,
     policy: Arc<CompiledPolicy>,
-    track_radius_m: f64,
     first: std::sync::Mutex<Option<Classifier>>,
 }
 
@@ -80,12 +68,6 @@ impl LabellerSetup {
     pub fn load(section: &ClassifySection, config_dir: &Path) -> Result<Option<Self>, LabelError> {
         if !section.enabled {
             return Ok(None);
-        }
-        if !(section.track_radius_m.is_finite() && section.track_radius_m > 0.0) {
-            return Err(LabelError::Invalid {
-                field: "track_radius_m",
-                reason: format!("{} must be finite and > 0", section.track_radius_m),
-            });
         }
         // `join` keeps an absolute path as it is.
         let resolve = |p: &PathBuf| config_dir.join(p);
@@ -104,7 +86,6 @@ impl LabellerSetup {
         Ok(Some(Self {
             config,
             policy: Arc::new(policy),
-            track_radius_m: section.track_radius_m,
             first: std::sync::Mutex::new(Some(classifier)),
         }))
     }
@@ -120,7 +101,6 @@ impl LabellerSetup {
         Ok(Labeller {
             classifier,
             policy: self.policy.clone(),
-            track_radius_m: self.track_radius_m,
             tracks: Vec::new(),
         })
     }
@@ -129,8 +109,18 @@ impl LabellerSetup {
 #[derive(Debug)]
 struct Track {
     id: u32,
-    position_enu_m: Option<[f64; 3]>,
     evidence: ChangeTrack,
+}
+
+/// What the classify stage knows of one change track.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackLabel {
+    /// Top-1 class of the track's mean probabilities.
+    pub label: Option<String>,
+    /// Its mean probability.
+    pub label_confidence: Option<f32>,
+    /// The map-update decision on the track's evidence.
+    pub map_update: mapdelta_classify::MapUpdateDecision,
 }
 
 /// A classifier, the policy and the change tracks seen so far.
@@ -138,7 +128,6 @@ struct Track {
 pub struct Labeller {
     classifier: Classifier,
     policy: Arc<CompiledPolicy>,
-    track_radius_m: f64,
     tracks: Vec<Track>,
 }
 
@@ -193,43 +182,47 @@ impl Labeller {
             let b = r.bbox_px;
             let extent =
                 (f64::from((b[2] - b[0]).max(0.0)) * f64::from((b[3] - b[1]).max(0.0))).sqrt();
-            let track = self.track_for(r.position_enu_m);
-            track.evidence.observe(c, r.features, extent);
-            r.track_id = Some(track.id);
-            r.map_update = Some(policy.decide(&track.evidence.evidence()));
+            match r.track_id {
+                Some(id) => {
+                    let track = self.track(id);
+                    track.evidence.observe(c, r.features, extent);
+                    r.map_update = Some(policy.decide(&track.evidence.evidence()));
+                }
+                None => {
+                    let mut alone = ChangeTrack::new(self.classifier.num_classes());
+                    alone.observe(c, r.features, extent);
+                    r.map_update = Some(policy.decide(&alone.evidence()));
+                }
+            }
         }
     }
 
-    /// The track of a region at `position` (the nearest within the radius), or a new one.
-    fn track_for(&mut self, position: Option<[f64; 3]>) -> &mut Track {
-        let r_sq = self.track_radius_m * self.track_radius_m;
-        let found = position.and_then(|p| {
-            self.tracks
-                .iter()
-                .enumerate()
-                .filter_map(|(i, t)| {
-                    let q = t.position_enu_m?;
-                    let d = (0..3).map(|k| (p[k] - q[k]).powi(2)).sum::<f64>();
-                    (d <= r_sq).then_some((i, d))
-                })
-                .min_by(|a, b| a.1.total_cmp(&b.1))
-                .map(|(i, _)| i)
-        });
-        let index = match found {
-            Some(i) => {
-                if let (Some(t), Some(p)) = (self.tracks.get_mut(i), position) {
-                    t.position_enu_m = Some(p);
-                }
-                i
-            }
+    /// The accumulated label and decision of change track `track_id`, if it was classified.
+    pub fn track_label(&self, track_id: u32) -> Option<TrackLabel> {
+        let t = self.tracks.iter().find(|t| t.id == track_id)?;
+        let probs = t.evidence.mean_probabilities();
+        let top = probs
+            .iter()
+            .enumerate()
+            .max_by(|a, b| a.1.total_cmp(b.1))
+            .map(|(i, _)| i);
+        Some(TrackLabel {
+            label: top.and_then(|i| self.classifier.labels().get(i).cloned()),
+            label_confidence: top.and_then(|i| probs.get(i).copied()),
+            map_update: self.policy.decide(&t.evidence.evidence()),
+        })
+    }
+
+    /// The evidence of track `id`, started when first seen.
+    fn track(&mut self, id: u32) -> &mut Track {
+        let index = match self.tracks.iter().position(|t| t.id == id) {
+            Some(i) => i,
             None => {
                 if self.tracks.len() >= MAX_TRACKS {
                     self.tracks.remove(0);
                 }
-                let id = self.tracks.last().map_or(0, |t| t.id.wrapping_add(1));
                 self.tracks.push(Track {
                     id,
-                    position_enu_m: position,
                     evidence: ChangeTrack::new(self.classifier.num_classes()),
                 });
                 self.tracks.len() - 1
@@ -258,17 +251,24 @@ mod tests {
             RegionOut::new([400.0, 10.0, 450.0, 60.0], 12, 0.9, 1.0),
             RegionOut {
                 position_enu_m: Some([1.0, 2.0, 0.5]),
+                track_id: Some(4),
                 ..RegionOut::new([40.0, 30.0, 120.0, 110.0], 30, 0.8, 2.0)
             },
+            RegionOut::new([10.0, 10.0, 90.0, 90.0], 20, 0.8, 2.0),
         ];
         labeller.label(&rgb, &mut regions);
         let (bad, good) = (&regions[0], &regions[1]);
-        assert!(bad.label.is_none() && bad.track_id.is_none() && bad.map_update.is_none());
+        assert!(bad.label.is_none() && bad.map_update.is_none());
         assert!(
             good.label.as_deref().is_some_and(|l| !l.is_empty()),
             "{good:?}"
         );
         assert!(good.label_confidence.is_some_and(|c| c > 0.0 && c <= 1.0));
-        assert!(good.track_id.is_some() && good.map_update.is_some());
+        assert!(good.map_update.is_some());
+        let track = labeller.track_label(4).expect("track 4 classified");
+        assert_eq!(track.label, good.label);
+        assert_eq!(labeller.track_label(5), None, "never seen");
+        // Without a track, the region is still decided on, on its own evidence.
+        assert!(regions[2].map_update.is_some() && regions[2].label.is_some());
     }
 }

@@ -124,6 +124,8 @@ impl ParallaxWindow {
                             RegionOut {
                                 position_enu_m: Some(o.center_world_m),
                                 seeds: Some(o.seeds),
+                                seed_points_world_m: o.seed_points_world_m.clone(),
+                                support_height_m: Some(o.support_height_m),
                                 ..RegionOut::new(
                                     b,
                                     features,

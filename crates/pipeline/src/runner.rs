@@ -64,6 +64,9 @@ pub enum PipelineError {
     /// The classifier or the map-update policy could not be loaded.
     #[error("classifier: {0}")]
     Classify(#[from] LabelError),
+    /// The change tracker's parameters were refused (`[change.track]`).
+    #[error("[change.track]: {0}")]
+    Track(#[source] mapdelta_change::ChangeError),
     /// A compute job panicked (a bug: reported, the pipeline stops).
     #[error("a compute job panicked on frame {seq}")]
     Panicked {
@@ -305,7 +308,13 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
         None => None,
     };
     let annotate = parts.annotate_dir.is_some();
-    let finisher = Finisher::new(parts.detector.clone(), labeller, annotate);
+    let finisher = Finisher::new(
+        parts.detector.clone(),
+        parts.cfg.change.track.clone(),
+        labeller,
+        annotate,
+    )
+    .map_err(PipelineError::Track)?;
     let images = parts
         .annotate_dir
         .clone()

@@ -36,6 +36,61 @@ pub struct RegionOut {
     pub track_id: Option<u32>,
     /// The map-update decision on that track's evidence so far.
     pub map_update: Option<mapdelta_classify::MapUpdateDecision>,
+    /// World positions of the seeds (multi-view test), ENU metres; for the change tracker,
+    /// not written out.
+    #[serde(skip)]
+    pub seed_points_world_m: Vec<[f64; 3]>,
+    /// Height of the surface under the object (multi-view test), ENU metres.
+    #[serde(skip)]
+    pub support_height_m: Option<f64>,
+}
+
+/// One change track's estimate, written as a `{"type": "change", ...}` record when it
+/// changed in a frame and, for every track, at the end of the stream.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChangeOut {
+    /// The track id (the `track_id` of its detection records).
+    pub track_id: u32,
+    /// Fused centre of the object, ENU metres from the map origin.
+    pub position_enu_m: [f64; 3],
+    /// The same centre, WGS84 latitude, degrees.
+    pub lat_deg: f64,
+    /// WGS84 longitude, degrees.
+    pub lon_deg: f64,
+    /// Height above the WGS84 ellipsoid, metres.
+    pub h_ellipsoid_m: f64,
+    /// One-sigma uncertainty of the centre, metres.
+    pub sigma_m: f64,
+    /// Robust extent of the object (east, north, up), metres.
+    pub extent_m: [f64; 3],
+    /// Frames that saw it.
+    pub frames_observed: u32,
+    /// First frame that saw it.
+    pub first_frame: u32,
+    /// Last frame that saw it.
+    pub last_frame: u32,
+    /// Top-1 class of its crops' mean probabilities (classify stage).
+    pub label: Option<String>,
+    /// That class's mean probability.
+    pub label_confidence: Option<f32>,
+    /// The map-update decision on the track's evidence.
+    pub map_update: Option<serde_json::Value>,
+    /// Written at the end of the stream (the track's final estimate).
+    #[serde(rename = "final")]
+    pub is_final: bool,
+}
+
+/// One `{"type": "change", ...}` line of `detections.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ChangeRecord {
+    /// Always `change`.
+    #[serde(rename = "type")]
+    pub kind: String,
+    /// The frame whose processing produced this estimate.
+    pub frame: u32,
+    /// The estimate.
+    #[serde(flatten)]
+    pub change: ChangeOut,
 }
 
 impl RegionOut {
@@ -52,6 +107,8 @@ impl RegionOut {
             label_confidence: None,
             track_id: None,
             map_update: None,
+            seed_points_world_m: Vec::new(),
+            support_height_m: None,
         }
     }
 }
@@ -85,15 +142,22 @@ pub struct FrameResult {
     pub camera_center_enu_m: [f64; 3],
     /// The change regions.
     pub regions: Vec<RegionOut>,
+    /// Change tracks whose estimate this frame changed (and, on the last frame of a stream,
+    /// every track, final).
+    pub changes: Vec<ChangeOut>,
     /// Stage durations, µs.
     pub times: StageTimes,
     /// Annotated image written, if any.
     pub annotated: Option<PathBuf>,
 }
 
-/// One line of `detections.jsonl`: one change region.
+/// One `{"type": "detection", ...}` line of `detections.jsonl`: one change region of one
+/// frame.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DetectionRecord {
+    /// Always `detection`.
+    #[serde(rename = "type", default = "detection_kind")]
+    pub kind: String,
     /// Image sequence number.
     pub frame: u32,
     /// Exposure time, UNIX µs; the vehicle boot time in µs when `time_base` is `boot`.
@@ -145,6 +209,10 @@ pub struct DetectionRecord {
     pub map_update: Option<serde_json::Value>,
 }
 
+fn detection_kind() -> String {
+    "detection".into()
+}
+
 fn snake<T: Serialize>(v: &T) -> String {
     match serde_json::to_value(v) {
         Ok(serde_json::Value::String(s)) => s,
@@ -164,6 +232,7 @@ impl FrameResult {
         self.regions
             .iter()
             .map(|r| DetectionRecord {
+                kind: detection_kind(),
                 frame: self.seq,
                 time_usec: self.exposure_time_us.unwrap_or(self.exposure_boot_us),
                 time_base: if self.exposure_time_us.is_some() {
@@ -189,6 +258,18 @@ impl FrameResult {
                     .map_update
                     .as_ref()
                     .and_then(|d| serde_json::to_value(d).ok()),
+            })
+            .collect()
+    }
+
+    /// The `{"type": "change"}` records of this frame (one per changed track).
+    pub fn change_records(&self) -> Vec<ChangeRecord> {
+        self.changes
+            .iter()
+            .map(|c| ChangeRecord {
+                kind: "change".into(),
+                frame: self.seq,
+                change: c.clone(),
             })
             .collect()
     }
@@ -256,8 +337,14 @@ impl JsonlSink {
 
 impl DetectionSink for JsonlSink {
     fn frame(&mut self, result: &FrameResult) -> Result<(), SinkError> {
+        let mut lines = Vec::with_capacity(result.regions.len() + result.changes.len());
         for rec in result.records() {
-            let line = serde_json::to_string(&rec)?;
+            lines.push(serde_json::to_string(&rec)?);
+        }
+        for rec in result.change_records() {
+            lines.push(serde_json::to_string(&rec)?);
+        }
+        for line in lines {
             writeln!(self.out, "{line}").map_err(|source| SinkError::Io {
                 path: self.path.clone(),
                 source,
@@ -347,23 +434,40 @@ pub enum ReadDetectionsError {
     },
 }
 
-/// Reads a detections file back (blank lines skipped); errors name the line.
+/// Reads a detections file back: its detection records, in file order (blank lines and
+/// `{"type": "change"}` records skipped); errors name the line.
 pub fn read_detections(path: &Path) -> Result<Vec<DetectionRecord>, ReadDetectionsError> {
+    let (detections, _) = read_records(path)?;
+    Ok(detections)
+}
+
+/// Reads a detections file back: its detection records and its change records, each in file
+/// order; errors name the line.
+pub fn read_records(
+    path: &Path,
+) -> Result<(Vec<DetectionRecord>, Vec<ChangeRecord>), ReadDetectionsError> {
     let text = std::fs::read_to_string(path).map_err(|source| ReadDetectionsError::Io {
         path: path.to_path_buf(),
         source,
     })?;
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|source| ReadDetectionsError::Parse {
-                path: path.to_path_buf(),
-                line: i + 1,
-                source,
-            })
-        })
-        .collect()
+    let (mut detections, mut changes) = (Vec::new(), Vec::new());
+    for (i, l) in text.lines().enumerate() {
+        if l.trim().is_empty() {
+            continue;
+        }
+        let err = |source| ReadDetectionsError::Parse {
+            path: path.to_path_buf(),
+            line: i + 1,
+            source,
+        };
+        let value: serde_json::Value = serde_json::from_str(l).map_err(err)?;
+        if value.get("type").and_then(|t| t.as_str()) == Some("change") {
+            changes.push(serde_json::from_value(value).map_err(err)?);
+        } else {
+            detections.push(serde_json::from_value(value).map_err(err)?);
+        }
+    }
+    Ok((detections, changes))
 }
 
 #[cfg(test)]
@@ -391,6 +495,22 @@ mod tests {
                 position_enu_m: Some([0.9, -0.5, 0.2]),
                 ..RegionOut::new([10.0, 20.0, 30.5, 40.0], 25, 0.995, 1.5)
             }],
+            changes: vec![ChangeOut {
+                track_id: 3,
+                position_enu_m: [0.9, -0.5, 0.1],
+                lat_deg: 47.39769,
+                lon_deg: 8.54561,
+                h_ellipsoid_m: 488.1,
+                sigma_m: 0.02,
+                extent_m: [0.2, 0.2, 0.2],
+                frames_observed: 4,
+                first_frame: 3,
+                last_frame: 7,
+                label: Some("carton".into()),
+                label_confidence: Some(0.4),
+                map_update: None,
+                is_final: false,
+            }],
             times,
             annotated: None,
         }
@@ -404,12 +524,14 @@ mod tests {
         s.frame(&result()).expect("write");
         let mut empty = result();
         empty.regions.clear();
+        empty.changes.clear();
         s.frame(&empty).expect("write");
         s.finish().expect("flush");
-        assert_eq!(s.records(), 1);
+        assert_eq!(s.records(), 2);
         let text = std::fs::read_to_string(&p).expect("read");
         let v: serde_json::Value =
             serde_json::from_str(text.lines().next().expect("one line")).expect("json");
+        assert_eq!(v["type"], "detection");
         assert_eq!(v["frame"], 7);
         assert_eq!(v["time_usec"], 1_717_254_601_936_598u64);
         assert_eq!(v["time_base"], "unix");
@@ -420,8 +542,25 @@ mod tests {
         assert_eq!(v["pose_source"], "refined");
         assert_eq!(v["altitude_source"], "gnss_ellipsoid");
         assert_eq!(v["stage_ms"]["extract"], 1.5);
+        let c: serde_json::Value =
+            serde_json::from_str(text.lines().nth(1).expect("two lines")).expect("json");
+        assert_eq!(c["type"], "change");
+        assert_eq!(c["track_id"], 3);
+        assert_eq!(c["position_enu_m"], serde_json::json!([0.9, -0.5, 0.1]));
+        for key in [
+            "lat_deg",
+            "lon_deg",
+            "h_ellipsoid_m",
+            "sigma_m",
+            "frames_observed",
+        ] {
+            assert!(c[key].is_number(), "{key}: {c}");
+        }
+        assert_eq!(c["final"], false);
         let back = read_detections(&p).expect("read back");
         assert_eq!(back, result().records());
+        let (_, changes) = read_records(&p).expect("read back");
+        assert_eq!(changes, result().change_records());
         std::fs::write(&p, "{\"frame\": 1}\n").expect("write");
         let err = read_detections(&p).expect_err("missing fields");
         assert!(err.to_string().contains("d.jsonl:1"), "{err}");

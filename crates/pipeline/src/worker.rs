@@ -155,6 +155,7 @@ fn frame_result(
             .iter()
             .map(|r| RegionOut::new(r.bbox_px, r.feature_count, r.score, r.density))
             .collect(),
+        changes: Vec::new(),
         times,
         annotated: None,
     }

@@ -1,0 +1,529 @@
+//! Change tracks: one per physical change over a flight, with a 3D centre fused over every
+//! frame that saw it and an uncertainty.
+//!
+//! A frame's multi-view objects ([`crate::ObjectRegion`]) carry the world positions of their
+//! seeds (features on the object's visible surface) and the height of the surface the object
+//! stands on. One frame sees one side of an object, so the mean of its seeds lies on that
+//! side, not at the centre (by half the object's depth). A track therefore keeps the seeds of
+//! all its frames, from all the sides the flight saw, and estimates the centre from their
+//! union: horizontally the middle of the seeds' robust extent (the `extent_quantile` and
+//! `1 - extent_quantile` quantiles along east and north), vertically the middle between the
+//! support height (median over frames) and the robust top of the seeds.
+//!
+//! `sigma_m` is the standard error of that estimate from the scatter of the per-frame
+//! centres (each computed the same way from one frame's seeds), floored at `min_sigma_m`; a
+//! track seen once reports a quarter of the largest extent of its seeds (floored too): one
+//! side seen, the centre is known only to within the object's size.
+//!
+//! Association: an object joins the track whose fused centre is nearest to its own centre,
+//! within `gate_m`; otherwise it starts a track. Several objects of one frame may join the
+//! same track (one physical object split in two by the clustering).
+//!
+//! Units: world (the map's ENU frame) metres throughout.
+
+use crate::ChangeError;
+
+/// Parameters of the [`ChangeTracker`].
+#[derive(Debug, Clone, PartialEq)]
+#[cfg_attr(feature = "serde", derive(serde::Serialize, serde::Deserialize))]
+#[cfg_attr(feature = "serde", serde(deny_unknown_fields, default))]
+pub struct TrackConfig {
+    /// An object joins the nearest track whose centre is within this distance, metres.
+    pub gate_m: f64,
+    /// Floor of a track's reported uncertainty, metres.
+    pub min_sigma_m: f64,
+    /// Quantile that bounds a track's robust extent (and `1 - q` the other side), in
+    /// [0, 0.5).
+    pub extent_quantile: f64,
+    /// Seeds kept per track (the oldest frames' are dropped first).
+    pub max_points: usize,
+    /// Tracks kept (the least recently seen is forgotten first).
+    pub max_tracks: usize,
+}
+
+impl Default for TrackConfig {
+    fn default() -> Self {
+        TrackConfig {
+            gate_m: 0.5,
+            min_sigma_m: 0.01,
+            extent_quantile: 0.1,
+            max_points: 4096,
+            max_tracks: 256,
+        }
+    }
+}
+
+impl TrackConfig {
+    /// Checks every field's range.
+    pub fn validate(&self) -> Result<(), ChangeError> {
+        let bad = |field: &'static str, value: String, reason: &'static str| {
+            Err(ChangeError::InvalidConfig {
+                field,
+                value,
+                reason,
+            })
+        };
+        if !(self.gate_m.is_finite() && self.gate_m > 0.0) {
+            return bad(
+                "TrackConfig::gate_m",
+                self.gate_m.to_string(),
+                "must be finite and > 0",
+            );
+        }
+        if !(self.min_sigma_m.is_finite() && self.min_sigma_m >= 0.0) {
+            return bad(
+                "TrackConfig::min_sigma_m",
+                self.min_sigma_m.to_string(),
+                "must be finite and >= 0",
+            );
+        }
+        if !(0.0..0.5).contains(&self.extent_quantile) {
+            return bad(
+                "TrackConfig::extent_quantile",
+                self.extent_quantile.to_string(),
+                "must be in [0, 0.5)",
+            );
+        }
+        if self.max_points == 0 {
+            return bad("TrackConfig::max_points", "0".into(), "must be >= 1");
+        }
+        if self.max_tracks == 0 {
+            return bad("TrackConfig::max_tracks", "0".into(), "must be >= 1");
+        }
+        Ok(())
+    }
+}
+
+/// What one frame saw of one object.
+#[derive(Debug, Clone, Copy)]
+pub struct Observation<'a> {
+    /// Seeds of the object, world metres (non-finite ones are ignored).
+    pub seeds_world_m: &'a [[f64; 3]],
+    /// Height of the surface under the object, world metres.
+    pub support_height_m: f64,
+}
+
+/// A track's current estimate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackEstimate {
+    /// Track id, unique over the tracker's life.
+    pub track_id: u32,
+    /// Fused centre of the object, world ENU metres.
+    pub position_enu_m: [f64; 3],
+    /// Its uncertainty (standard error, one sigma, isotropic), metres.
+    pub sigma_m: f64,
+    /// Robust extent of the seeds (east, north, up down to the support), metres.
+    pub extent_m: [f64; 3],
+    /// Frames that saw the object.
+    pub frames_observed: u32,
+    /// First and last frame that saw it (the caller's frame numbers).
+    pub first_frame: u32,
+    /// Last frame that saw it.
+    pub last_frame: u32,
+}
+
+#[derive(Debug, Clone)]
+struct TrackState {
+    /// Seeds of every frame, oldest first, with the frame number each came from.
+    points: Vec<([f64; 3], u32)>,
+    /// Per-frame centres, for the scatter.
+    frame_centres: Vec<[f64; 3]>,
+    /// Per-frame support heights.
+    supports: Vec<f64>,
+    estimate: TrackEstimate,
+}
+
+/// The change tracks of one flight (see the module docs).
+#[derive(Debug, Clone)]
+pub struct ChangeTracker {
+    cfg: TrackConfig,
+    tracks: Vec<TrackState>,
+    next_id: u32,
+}
+
+impl ChangeTracker {
+    /// An empty tracker; errors on an invalid config.
+    pub fn new(cfg: TrackConfig) -> Result<Self, ChangeError> {
+        cfg.validate()?;
+        Ok(ChangeTracker {
+            cfg,
+            tracks: Vec::new(),
+            next_id: 0,
+        })
+    }
+
+    /// Adds frame `frame`'s objects; returns, per object, the id of the track it joined or
+    /// started (`None` for an object with no finite seed).
+    pub fn observe(&mut self, frame: u32, objects: &[Observation<'_>]) -> Vec<Option<u32>> {
+        // Decide every object's track against the estimates before this frame, then update.
+        let mut joins: Vec<Option<(usize, [f64; 3])>> = Vec::with_capacity(objects.len());
+        for o in objects {
+            let seeds: Vec<[f64; 3]> = finite_points(o.seeds_world_m);
+            let Some(centre) = centre_of(&seeds, &[o.support_height_m], self.cfg.extent_quantile)
+            else {
+                joins.push(None);
+                continue;
+            };
+            let nearest = self
+                .tracks
+                .iter()
+                .enumerate()
+                .map(|(i, t)| (i, distance(&t.estimate.position_enu_m, &centre)))
+                .filter(|(_, d)| *d <= self.cfg.gate_m)
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            let index = match nearest {
+                Some((i, _)) => i,
+                None => self.start_track(frame),
+            };
+            joins.push(Some((index, centre)));
+        }
+        let mut touched: Vec<usize> = Vec::new();
+        for (o, join) in objects.iter().zip(&joins) {
+            let Some((index, centre)) = join else {
+                continue;
+            };
+            let Some(t) = self.tracks.get_mut(*index) else {
+                continue;
+            };
+            t.points.extend(
+                finite_points(o.seeds_world_m)
+                    .into_iter()
+                    .map(|p| (p, frame)),
+            );
+            if o.support_height_m.is_finite() {
+                t.supports.push(o.support_height_m);
+            }
+            t.frame_centres.push(*centre);
+            if !touched.contains(index) {
+                touched.push(*index);
+            }
+        }
+        for &i in &touched {
+            if let Some(t) = self.tracks.get_mut(i) {
+                let excess = t.points.len().saturating_sub(self.cfg.max_points);
+                t.points.drain(..excess);
+                t.estimate.frames_observed += 1;
+                t.estimate.last_frame = frame;
+                refresh(t, &self.cfg);
+            }
+        }
+        let ids: Vec<Option<u32>> = joins
+            .iter()
+            .map(|j| j.and_then(|(i, _)| self.tracks.get(i).map(|t| t.estimate.track_id)))
+            .collect();
+        self.forget_oldest();
+        ids
+    }
+
+    /// The current estimate of track `track_id`, if it is still kept.
+    pub fn get(&self, track_id: u32) -> Option<&TrackEstimate> {
+        self.tracks
+            .iter()
+            .map(|t| &t.estimate)
+            .find(|e| e.track_id == track_id)
+    }
+
+    /// Every kept track, in the order they were started.
+    pub fn tracks(&self) -> impl Iterator<Item = &TrackEstimate> {
+        self.tracks.iter().map(|t| &t.estimate)
+    }
+
+    fn start_track(&mut self, frame: u32) -> usize {
+        let id = self.next_id;
+        self.next_id = self.next_id.wrapping_add(1);
+        self.tracks.push(TrackState {
+            points: Vec::new(),
+            frame_centres: Vec::new(),
+            supports: Vec::new(),
+            estimate: TrackEstimate {
+                track_id: id,
+                position_enu_m: [f64::NAN; 3],
+                sigma_m: f64::NAN,
+                extent_m: [0.0; 3],
+                frames_observed: 0,
+                first_frame: frame,
+                last_frame: frame,
+            },
+        });
+        self.tracks.len() - 1
+    }
+
+    fn forget_oldest(&mut self) {
+        while self.tracks.len() > self.cfg.max_tracks {
+            let oldest = self
+                .tracks
+                .iter()
+                .enumerate()
+                .min_by_key(|(_, t)| t.estimate.last_frame)
+                .map(|(i, _)| i);
+            match oldest {
+                Some(i) => {
+                    self.tracks.remove(i);
+                }
+                None => break,
+            }
+        }
+    }
+}
+
+fn finite_points(points: &[[f64; 3]]) -> Vec<[f64; 3]> {
+    points
+        .iter()
+        .copied()
+        .filter(|p| p.iter().all(|v| v.is_finite()))
+        .collect()
+}
+
+fn distance(a: &[f64; 3], b: &[f64; 3]) -> f64 {
+    (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f64>().sqrt()
+}
+
+/// Quantile `q` of `values` (sorted in place), linear between ranks.
+fn quantile(values: &mut [f64], q: f64) -> Option<f64> {
+    if values.is_empty() {
+        return None;
+    }
+    values.sort_by(f64::total_cmp);
+    let pos = q.clamp(0.0, 1.0) * (values.len() - 1) as f64;
+    let lo = pos.floor() as usize;
+    let a = *values.get(lo)?;
+    let b = values.get(lo + 1).copied().unwrap_or(a);
+    Some(a + (b - a) * pos.fract())
+}
+
+/// Robust `[low, high]` of one coordinate of `points`.
+fn robust_range(points: &[[f64; 3]], axis: usize, q: f64) -> Option<(f64, f64)> {
+    let mut v: Vec<f64> = points.iter().map(|p| p[axis]).collect();
+    let lo = quantile(&mut v, q)?;
+    let hi = quantile(&mut v, 1.0 - q)?;
+    Some((lo, hi))
+}
+
+/// The centre estimate of the module docs from seeds and support heights (the median of the
+/// finite ones; without one, the seeds' own robust bottom).
+fn centre_of(points: &[[f64; 3]], supports: &[f64], q: f64) -> Option<[f64; 3]> {
+    let (e0, e1) = robust_range(points, 0, q)?;
+    let (n0, n1) = robust_range(points, 1, q)?;
+    let (u0, u1) = robust_range(points, 2, q)?;
+    let mut s: Vec<f64> = supports.iter().copied().filter(|v| v.is_finite()).collect();
+    let bottom = quantile(&mut s, 0.5).map_or(u0, |g| g.min(u1));
+    Some([(e0 + e1) / 2.0, (n0 + n1) / 2.0, (bottom + u1) / 2.0])
+}
+
+fn refresh(t: &mut TrackState, cfg: &TrackConfig) {
+    let points: Vec<[f64; 3]> = t.points.iter().map(|(p, _)| *p).collect();
+    let Some(centre) = centre_of(&points, &t.supports, cfg.extent_quantile) else {
+        return;
+    };
+    let q = cfg.extent_quantile;
+    let extent = |axis: usize| robust_range(&points, axis, q).map_or(0.0, |(a, b)| b - a);
+    let mut supports: Vec<f64> = t.supports.clone();
+    let bottom = quantile(&mut supports, 0.5);
+    let top = robust_range(&points, 2, q).map(|(_, hi)| hi);
+    let up = match (bottom, top) {
+        (Some(b), Some(h)) => (h - b).max(0.0),
+        _ => extent(2),
+    };
+    t.estimate.extent_m = [extent(0), extent(1), up];
+    let n = t.frame_centres.len();
+    let sigma = if n >= 2 {
+        let mean: [f64; 3] =
+            std::array::from_fn(|k| t.frame_centres.iter().map(|c| c[k]).sum::<f64>() / n as f64);
+        let var = t
+            .frame_centres
+            .iter()
+            .map(|c| distance(c, &mean).powi(2))
+            .sum::<f64>()
+            / (n - 1) as f64;
+        (var / n as f64).sqrt()
+    } else {
+        t.estimate.extent_m.iter().fold(0.0f64, |a, &b| a.max(b)) / 4.0
+    };
+    t.estimate.position_enu_m = centre;
+    t.estimate.sigma_m = sigma.max(cfg.min_sigma_m);
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Seeds on the faces of an axis-aligned box that a camera at `from` (a direction) sees:
+    /// a grid on each face whose outward normal points towards the camera.
+    fn visible_faces(centre: [f64; 3], size: [f64; 3], from: [f64; 3]) -> Vec<[f64; 3]> {
+        let mut out = Vec::new();
+        for axis in 0..3 {
+            for sign in [-1.0, 1.0] {
+                if from[axis] * sign <= 0.0 || axis == 2 && sign < 0.0 {
+                    continue;
+                }
+                let (a, b) = ((axis + 1) % 3, (axis + 2) % 3);
+                for i in 0..5 {
+                    for j in 0..5 {
+                        let mut p = centre;
+                        p[axis] += sign * size[axis] / 2.0;
+                        p[a] += (f64::from(i) / 4.0 - 0.5) * size[a];
+                        p[b] += (f64::from(j) / 4.0 - 0.5) * size[b];
+                        out.push(p);
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn one_side_is_biased_and_several_sides_find_the_centre() {
+        let centre = [1.0, -2.0, 0.2];
+        let size = [0.4, 0.4, 0.4];
+        let mut tracker = ChangeTracker::new(TrackConfig::default()).expect("config");
+        let front = visible_faces(centre, size, [1.0, 0.0, 1.0]);
+        let ids = tracker.observe(
+            0,
+            &[Observation {
+                seeds_world_m: &front,
+                support_height_m: 0.0,
+            }],
+        );
+        let id = ids[0].expect("a track");
+        let once = tracker.get(id).expect("kept").clone();
+        // Seen from +x only: the east coordinate is pulled towards the +x face.
+        assert!(once.position_enu_m[0] > centre[0] + 0.03, "{once:?}");
+        assert!(
+            once.sigma_m >= 0.1 - 1e-9,
+            "one view: sigma from the size, {once:?}"
+        );
+        for (frame, from) in [
+            (1, [-1.0, 0.0, 1.0]),
+            (2, [0.0, 1.0, 1.0]),
+            (3, [0.0, -1.0, 1.0]),
+        ] {
+            let seeds = visible_faces(centre, size, from);
+            let got = tracker.observe(
+                frame,
+                &[Observation {
+                    seeds_world_m: &seeds,
+                    support_height_m: 0.0,
+                }],
+            );
+            assert_eq!(got, vec![Some(id)], "frame {frame} joins the same track");
+        }
+        let fused = tracker.get(id).expect("kept");
+        assert_eq!(fused.frames_observed, 4);
+        assert_eq!((fused.first_frame, fused.last_frame), (0, 3));
+        assert!(distance(&fused.position_enu_m, &centre) < 0.02, "{fused:?}");
+        assert!(fused.sigma_m < once.sigma_m, "{fused:?}");
+        assert!((fused.extent_m[2] - 0.4).abs() < 0.05, "{fused:?}");
+    }
+
+    #[test]
+    fn distant_objects_get_their_own_tracks_and_bad_input_is_ignored() {
+        let mut tracker = ChangeTracker::new(TrackConfig::default()).expect("config");
+        let a = visible_faces([0.0, 0.0, 0.2], [0.4; 3], [1.0, 1.0, 1.0]);
+        let b = visible_faces([3.0, 0.0, 0.2], [0.4; 3], [1.0, 1.0, 1.0]);
+        let nan = [[f64::NAN, 0.0, 0.0]];
+        let ids = tracker.observe(
+            5,
+            &[
+                Observation {
+                    seeds_world_m: &a,
+                    support_height_m: 0.0,
+                },
+                Observation {
+                    seeds_world_m: &b,
+                    support_height_m: f64::NAN,
+                },
+                Observation {
+                    seeds_world_m: &nan,
+                    support_height_m: 0.0,
+                },
+            ],
+        );
+        assert!(
+            ids[0].is_some() && ids[1].is_some() && ids[0] != ids[1],
+            "{ids:?}"
+        );
+        assert_eq!(ids[2], None);
+        assert_eq!(tracker.tracks().count(), 2);
+        let eb = tracker.get(ids[1].expect("b")).expect("kept");
+        assert!(eb.position_enu_m.iter().all(|v| v.is_finite()), "{eb:?}");
+    }
+
+    #[test]
+    fn the_least_recently_seen_track_is_forgotten_first() {
+        let cfg = TrackConfig {
+            max_tracks: 2,
+            ..TrackConfig::default()
+        };
+        let mut tracker = ChangeTracker::new(cfg).expect("config");
+        let at = |x: f64| visible_faces([x, 0.0, 0.2], [0.3; 3], [0.0, 0.0, 1.0]);
+        let (p0, p1, p2) = (at(0.0), at(5.0), at(10.0));
+        let obs = |p: &[[f64; 3]]| -> Vec<[f64; 3]> { p.to_vec() };
+        let first = tracker.observe(
+            0,
+            &[Observation {
+                seeds_world_m: &obs(&p0),
+                support_height_m: 0.0,
+            }],
+        )[0];
+        tracker.observe(
+            1,
+            &[Observation {
+                seeds_world_m: &obs(&p1),
+                support_height_m: 0.0,
+            }],
+        );
+        tracker.observe(
+            2,
+            &[Observation {
+                seeds_world_m: &obs(&p2),
+                support_height_m: 0.0,
+            }],
+        );
+        assert_eq!(tracker.tracks().count(), 2);
+        assert!(tracker.get(first.expect("id")).is_none());
+    }
+
+    #[test]
+    fn invalid_configs_are_named() {
+        for (cfg, field) in [
+            (
+                TrackConfig {
+                    gate_m: 0.0,
+                    ..TrackConfig::default()
+                },
+                "gate_m",
+            ),
+            (
+                TrackConfig {
+                    min_sigma_m: f64::NAN,
+                    ..TrackConfig::default()
+                },
+                "min_sigma_m",
+            ),
+            (
+                TrackConfig {
+                    extent_quantile: 0.5,
+                    ..TrackConfig::default()
+                },
+                "extent_quantile",
+            ),
+            (
+                TrackConfig {
+                    max_points: 0,
+                    ..TrackConfig::default()
+                },
+                "max_points",
+            ),
+            (
+                TrackConfig {
+                    max_tracks: 0,
+                    ..TrackConfig::default()
+                },
+                "max_tracks",
+            ),
+        ] {
+            let err = ChangeTracker::new(cfg).expect_err("invalid");
+            assert!(err.to_string().contains(field), "{err}");
+        }
+    }
+}
