@@ -10,14 +10,7 @@ use mapdelta_colmap::{
 };
 
 fn fixture() -> PathBuf {
-    let dir =
-        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/chimney/map");
-    assert!(
-        dir.join("sparse/images.bin").is_file(),
-        "shared fixture missing at {}",
-        dir.display()
-    );
-    dir
+    mapdelta_testdata::shared_root().join("fixtures/chimney/map")
 }
 
 fn bin_model() -> Reconstruction {
@@ -26,6 +19,7 @@ fn bin_model() -> Reconstruction {
 
 #[test]
 fn txt_and_bin_load_to_identical_models_with_readme_counts() {
+    mapdelta_testdata::require_shared!("fixtures/chimney/map");
     let bin = bin_model();
     let txt = read_text_model(&fixture().join("sparse_txt")).expect("chimney TXT model loads");
     // COLMAP writes TXT floats with 17 significant digits: f64 round-trips exactly, so the
@@ -79,6 +73,7 @@ fn txt_and_bin_load_to_identical_models_with_readme_counts() {
 
 #[test]
 fn own_writers_round_trip_the_fixture() {
+    mapdelta_testdata::require_shared!("fixtures/chimney/map");
     let bin = bin_model();
     let b = encode_binary_model(&bin).unwrap();
     // Same layout as COLMAP's files: same sizes (COLMAP orders records differently).
@@ -99,6 +94,7 @@ fn own_writers_round_trip_the_fixture() {
 
 #[test]
 fn database_matches_the_model_and_every_track_resolves() {
+    mapdelta_testdata::require_shared!("fixtures/chimney/map");
     let dir = fixture();
     let recon = bin_model();
     let sidecars =
@@ -177,6 +173,7 @@ fn database_matches_the_model_and_every_track_resolves() {
 
 #[test]
 fn cutting_real_bin_files_always_errors_with_the_offset() {
+    mapdelta_testdata::require_shared!("fixtures/chimney/map");
     let dir = fixture().join("sparse");
     let cameras = std::fs::read(dir.join("cameras.bin")).unwrap();
     let images = std::fs::read(dir.join("images.bin")).unwrap();

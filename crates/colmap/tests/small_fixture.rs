@@ -43,12 +43,7 @@ fn small_fixture_loads_and_every_track_resolves() {
 
 #[test]
 fn small_fixture_is_an_exact_subset_of_the_shared_model() {
-    let shared = root().join("../shared/fixtures/chimney/map");
-    assert!(
-        shared.join("sparse/points3D.bin").is_file(),
-        "shared fixture missing at {}",
-        shared.display()
-    );
+    let shared = mapdelta_testdata::require_shared!("fixtures/chimney/map");
     let full = read_binary_model(&shared.join("sparse")).unwrap();
     let small_recon = read_binary_model(&small().join("sparse")).unwrap();
     let kept: BTreeSet<u32> = small_recon.images.keys().copied().collect();

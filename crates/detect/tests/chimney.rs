@@ -218,6 +218,7 @@ const TEST_IMAGES: [u32; 3] = [5, 22, 41];
 
 #[test]
 fn true_pose_matches_most_track_observations_leave_one_out() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let fx = load();
     for image_id in TEST_IMAGES {
         let recon = leave_one_out(&fx.recon, image_id);
@@ -253,6 +254,7 @@ fn true_pose_matches_most_track_observations_leave_one_out() {
 
 #[test]
 fn perturbed_pose_radius_still_finds_them_and_refinement_recovers_the_pose() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let fx = load();
     for (k, image_id) in TEST_IMAGES.into_iter().enumerate() {
         let recon = leave_one_out(&fx.recon, image_id);
@@ -343,6 +345,7 @@ fn perturbed_pose_radius_still_finds_them_and_refinement_recovers_the_pose() {
 
 #[test]
 fn detect_frame_chain_on_an_unchanged_view() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let fx = load();
     let image_id = 30;
     let recon = leave_one_out(&fx.recon, image_id);
@@ -486,6 +489,7 @@ fn detect_frame_chain_on_an_unchanged_view() {
 /// points that got a radius pairs them exactly as matching them against every point.
 #[test]
 fn planned_first_pass_pairs_as_a_pass_over_every_point() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let fx = load();
     let image_id = 22;
     let recon = leave_one_out(&fx.recon, image_id);

@@ -98,6 +98,7 @@ fn parse_model() -> (Camera, HashMap<u32, Image>, Vec<TrackedPoint>) {
 
 #[test]
 fn colmap_model_reprojects_like_the_fixture_reports() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let (camera, images, points) = parse_model();
     assert_eq!(camera.model(), CameraModel::SimpleRadial);
     assert_eq!(images.len(), 50);
@@ -175,6 +176,7 @@ fn rig_mount(gt: &Value) -> CameraMount {
 
 #[test]
 fn vehicle_pose_to_camera_pose_matches_ground_truth() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let origin_json: Value =
         serde_json::from_str(&read("geo_origin.json")).unwrap_or_else(|e| panic!("{e}"));
     let origin: Geodetic = serde_json::from_value(origin_json).unwrap_or_else(|e| panic!("{e}"));

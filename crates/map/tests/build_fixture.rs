@@ -22,10 +22,6 @@ fn small_dir() -> PathBuf {
     repo_root().join("tests/fixtures/colmap/chimney-small")
 }
 
-fn shared_map_dir() -> PathBuf {
-    repo_root().join("../shared/fixtures/chimney/map")
-}
-
 fn origin() -> Geodetic {
     Geodetic {
         lat_deg: 30.2862,
@@ -302,11 +298,7 @@ fn missing_keypoint_and_missing_image_are_errors() {
 
 #[test]
 fn full_chimney_fixture_txt_and_bin_build_identical_maps() {
-    let dir = shared_map_dir();
-    if !dir.join("database.db").exists() {
-        eprintln!("skipped: {} not found", dir.display());
-        return;
-    }
+    let dir = mapdelta_testdata::require_shared!("fixtures/chimney/map");
     let mut stages = Vec::new();
     let input = build_from_colmap(
         &dir.join("sparse"),

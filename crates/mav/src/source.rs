@@ -89,10 +89,9 @@ mod tests {
 
     #[tokio::test]
     async fn tlog_source_yields_the_fixture_and_bad_urls_fail_clearly() {
-        let path = concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../../shared/fixtures/chimney/flights/nochange/flight.tlog"
-        );
+        let path =
+            mapdelta_testdata::require_shared!("fixtures/chimney/flights/nochange/flight.tlog");
+        let path = path.to_str().expect("a UTF-8 fixture path");
         let mut src = tokio::time::timeout(
             std::time::Duration::from_secs(10),
             MessageSource::open(path, TlogReaderConfig::default(), LinkConfig::default()),

@@ -127,21 +127,25 @@ fn check_flight(flight: &str, expected_records: u64) {
 
 #[test]
 fn change_flight_pairs_every_frame_with_the_reported_pose() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     check_flight("change", 2626);
 }
 
 #[test]
 fn lighting_flight_pairs_every_frame_with_the_reported_pose() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     check_flight("lighting", 1052);
 }
 
 #[test]
 fn nochange_flight_pairs_every_frame_with_the_reported_pose() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     check_flight("nochange", 1402);
 }
 
 #[test]
 fn gps_raw_int_as_position_source_uses_alt_ellipsoid() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     use mapdelta_mav::ingest::{IngestConfig, PositionSource, TelemetryState};
     use mapdelta_mav::tlog::{TlogReader, TlogReaderConfig};
     let dir = flight_dir("change");

@@ -32,6 +32,7 @@ fn paired_frames(state: &TelemetryState) -> usize {
 
 #[test]
 fn bad_crc_is_counted_with_its_offset_and_skipped() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let mut bytes = change_tlog();
     let offs = record_offsets(&bytes);
     let victim = offs[100];
@@ -51,6 +52,7 @@ fn bad_crc_is_counted_with_its_offset_and_skipped() {
 
 #[test]
 fn truncated_packet_inside_the_log_resyncs_to_the_next_record() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let bytes = change_tlog();
     let offs = record_offsets(&bytes);
     let (a, b) = (offs[500], offs[501]);
@@ -68,6 +70,7 @@ fn truncated_packet_inside_the_log_resyncs_to_the_next_record() {
 
 #[test]
 fn garbage_between_records_is_skipped_exactly() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let bytes = change_tlog();
     let offs = record_offsets(&bytes);
     let at = offs[42];
@@ -87,6 +90,7 @@ fn garbage_between_records_is_skipped_exactly() {
 
 #[test]
 fn unknown_message_ids_are_skipped_by_length() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let bytes = change_tlog();
     let offs = record_offsets(&bytes);
     let at = offs[7];
@@ -119,6 +123,7 @@ fn unknown_message_ids_are_skipped_by_length() {
 
 #[test]
 fn duplicated_and_out_of_order_records_do_not_change_the_poses() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let bytes = change_tlog();
     let offs = record_offsets(&bytes);
     let rec = |i: usize| &bytes[offs[i]..offs.get(i + 1).copied().unwrap_or(bytes.len())];
@@ -153,6 +158,7 @@ fn duplicated_and_out_of_order_records_do_not_change_the_poses() {
 
 #[test]
 fn log_cut_mid_record_reports_the_record_offset() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let bytes = change_tlog();
     let offs = record_offsets(&bytes);
     for (cut_record, into) in [(2000usize, 3usize), (2000, 8), (2000, 12), (2625, 20)] {
@@ -168,6 +174,7 @@ fn log_cut_mid_record_reports_the_record_offset() {
 
 #[test]
 fn random_damage_never_panics_and_is_accounted() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let clean = change_tlog();
     let mut seed = 0x9E37_79B9_7F4A_7C15u64;
     let mut next = move || {
@@ -289,6 +296,7 @@ fn write_segment(
 
 #[test]
 fn reboot_mid_log_resets_the_clock_and_triggers() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let mut bytes = Vec::new();
     {
         let mut w = TlogWriter::new(&mut bytes, std::path::Path::new("<memory>"));

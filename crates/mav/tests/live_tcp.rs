@@ -16,6 +16,7 @@ use tokio::time::timeout;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn tcpout_link_yields_stamped_messages_and_counts_a_corrupted_frame() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let bytes = std::fs::read(flight_dir("change").join("flight.tlog")).expect("flight.tlog");
     let offs = record_offsets(&bytes);
     let mut frames = Vec::new();

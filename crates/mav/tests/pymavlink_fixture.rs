@@ -25,6 +25,7 @@ fn close(a: f64, b: f64, tol: f64, what: &str) {
 
 #[test]
 fn pymavlink_written_log_decodes_field_by_field() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let expected: Value = serde_json::from_str(
         &std::fs::read_to_string(fixture("pymavlink_mixed.json")).expect("json"),
     )

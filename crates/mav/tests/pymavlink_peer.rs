@@ -50,6 +50,7 @@ fn free_udp_port() -> u16 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn px4_like_udp_stream_is_ingested_and_triggers_pair_with_the_true_pose() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     require_pymavlink();
     let tmp = tempfile::tempdir().expect("tempdir");
     let expected_path = tmp.path().join("expected.json");
@@ -170,6 +171,7 @@ async fn px4_like_udp_stream_is_ingested_and_triggers_pair_with_the_true_pose() 
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn our_tlog_writer_output_is_read_back_by_pymavlink() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     require_pymavlink();
     let tmp = tempfile::tempdir().expect("tempdir");
     let out_path = tmp.path().join("written.tlog");

@@ -492,12 +492,8 @@ mod tests {
 
     #[test]
     fn reads_the_fixture_ground_truth() {
-        let p = Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/fixtures/chimney/flights/change/ground_truth.json");
-        if !p.is_file() {
-            eprintln!("skipping: {} not present", p.display());
-            return;
-        }
+        let p =
+            mapdelta_testdata::require_shared!("fixtures/chimney/flights/change/ground_truth.json");
         let g = GroundTruth::from_file(&p).expect("ground truth");
         assert_eq!(g.frames.len(), 12);
         let s = score(&g, &[], 0.5);

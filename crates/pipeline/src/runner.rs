@@ -880,17 +880,9 @@ mod tests {
         assert_eq!(ok, Some(5));
     }
 
-    fn fixture() -> std::path::PathBuf {
-        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/fixtures/chimney")
-    }
-
     #[tokio::test(start_paused = true)]
     async fn pairing_waits_for_telemetry_past_the_exposure_then_times_out() {
-        let fx = fixture();
-        if !fx.is_dir() {
-            eprintln!("skipping: {} not present", fx.display());
-            return;
-        }
+        let fx = mapdelta_testdata::require_shared!("fixtures/chimney");
         let flight = FlightDir::open(&fx.join("flights/change")).expect("flight");
         let rig = Arc::new(RigConfig::from_file(&fx.join("rig.toml")).expect("rig"));
         let (msgs, _) = flight

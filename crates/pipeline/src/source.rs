@@ -386,12 +386,6 @@ pub async fn watch_directory(
 mod tests {
     use super::*;
 
-    fn fixture_flight(name: &str) -> PathBuf {
-        Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../../../shared/fixtures/chimney/flights")
-            .join(name)
-    }
-
     #[test]
     fn sequence_numbers_from_names() {
         assert_eq!(seq_from_filename(Path::new("frames/0012.jpg")), Some(12));
@@ -403,11 +397,7 @@ mod tests {
 
     #[test]
     fn opens_the_fixture_flight() {
-        let dir = fixture_flight("change");
-        if !dir.is_dir() {
-            eprintln!("skipping: {} not present", dir.display());
-            return;
-        }
+        let dir = mapdelta_testdata::require_shared!("fixtures/chimney/flights/change");
         let f = FlightDir::open(&dir).expect("fixture flight");
         assert_eq!(f.frames.len(), 12);
         let frames = f.source_frames();

@@ -31,6 +31,7 @@ fn extractor() -> Extractor {
 
 #[test]
 fn bit_exact_from_colmap_decoded_pixels() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let png = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../tests/fixtures/sift/map_0000_colmap_grey.png");
     let img = GreyImage::open(&png).expect("fixture png decodes");
@@ -75,6 +76,7 @@ fn subsample(f: &Features, step: usize) -> Features {
 
 #[test]
 fn jpeg_path_meets_the_agreement_goals() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let fx = compare::fixture_dir();
     let db = db();
     let name = "map_0016.jpg";

@@ -7,6 +7,7 @@ use mapdelta_sim::{run_simulation, Scene, SimConfig};
 
 #[test]
 fn trials_meet_the_goals_on_the_chimney_fixture() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let scene = Scene::from_fixture(&default_fixture_dir()).expect("fixture map");
     assert_eq!(scene.map.len(), 11347);
     for trial in 1..=3u8 {
@@ -42,6 +43,7 @@ fn trials_meet_the_goals_on_the_chimney_fixture() {
 
 #[test]
 fn outputs_follow_the_fixture_schema() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let scene = Scene::from_fixture(&default_fixture_dir()).expect("fixture map");
     let mut cfg = SimConfig::new(2, 7).expect("config");
     cfg.frames = 3;
