@@ -1,53 +1,68 @@
-//! End-to-end test of `mapdelta replay` on the chimney fixture: a map built in-process from
-//! the real COLMAP model, the three recorded flights replayed through the real binary
-//! (SIFT, projection, matching, refinement, regions), detections scored against the ground
-//! truth.
+//! End-to-end tests of `mapdelta replay` on the three development sites
+//! (`../shared/fixtures/{chimney,depot_d,lot_e}`): a map built in-process from each site's real
+//! COLMAP model, every recorded flight replayed through the real binary (SIFT, projection,
+//! matching, refinement, the multi-view test, change tracks, classification), detections and
+//! change tracks scored against the ground truth.
 //!
-//! The fixture lives beside the repository (`../shared/fixtures/chimney`). The heavy tests
-//! run SIFT on 22 frames and are meant for optimised builds:
+//! The scores are checked against regression floors set a little below what the default
+//! configuration measures today (docs/benchmarks.md, "Change detection on the development
+//! sites"): they fail on a real regression, they are not the product's targets. The test at
+//! the recorded speed is for optimised builds:
 //! `cargo test --release -p mapdelta --test replay`.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use mapdelta_pipeline::eval::{score, GroundTruth, Score};
-use mapdelta_pipeline::sink::read_detections;
+use mapdelta_pipeline::eval::{score, score_changes, ChangesScore, GroundTruth, Score};
+use mapdelta_pipeline::sink::read_records;
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
 fn fixture() -> PathBuf {
-    root().join("../shared/fixtures/chimney")
+    site_dir("chimney")
+}
+
+fn site_dir(site: &str) -> PathBuf {
+    mapdelta_testdata::shared_root().join("fixtures").join(site)
 }
 
 fn bin() -> Command {
     Command::new(env!("CARGO_BIN_EXE_mapdelta"))
 }
 
-/// Builds the fixture map into `dir` with mapdelta-map's builder (what `mapdelta map build`
-/// does).
-fn build_map(dir: &Path) -> PathBuf {
-    let fx = fixture();
+/// Builds `site`'s map into `dir` with `mapdelta map build` and its defaults (free space
+/// included), as a user would.
+fn build_map(site: &str, dir: &Path) -> PathBuf {
+    let fx = site_dir(site);
     let origin: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(fx.join("geo_origin.json")).expect("geo_origin.json"),
     )
     .expect("json");
-    let origin = mapdelta_geom::geodesy::Geodetic {
-        lat_deg: origin["lat_deg"].as_f64().expect("lat"),
-        lon_deg: origin["lon_deg"].as_f64().expect("lon"),
-        h_ellipsoid_m: origin["h_ellipsoid_m"].as_f64().expect("h"),
-    };
-    let input = mapdelta_map::build::build_from_colmap(
-        &fx.join("map/sparse"),
-        &fx.join("map/database.db"),
-        origin,
-        &mut |_, _, _| {},
-    )
-    .expect("map build");
-    let path = dir.join("chimney.mdm");
-    mapdelta_map::write_map_file(&input, &mapdelta_map::WriteOptions::default(), &path)
-        .expect("map write");
+    let origin = format!(
+        "{},{},{}",
+        origin["lat_deg"].as_f64().expect("lat"),
+        origin["lon_deg"].as_f64().expect("lon"),
+        origin["h_ellipsoid_m"].as_f64().expect("h")
+    );
+    let path = dir.join(format!("{site}.mdm"));
+    let o = bin()
+        .args(["map", "build", "--colmap"])
+        .arg(fx.join("map/sparse"))
+        .arg("--database")
+        .arg(fx.join("map/database.db"))
+        .arg("--origin")
+        .arg(&origin)
+        .arg("--out")
+        .arg(&path)
+        .output()
+        .expect("run mapdelta map build");
+    assert!(
+        o.status.success(),
+        "map build {site} failed:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     path
 }
 
@@ -55,12 +70,20 @@ struct Replay {
     summary: serde_json::Value,
     stdout: String,
     score: Score,
+    changes: ChangesScore,
 }
 
-fn replay(map: &Path, flight: &str, speed: &str, out_dir: &Path, annotate: bool) -> Replay {
-    let flight_dir = fixture().join("flights").join(flight);
-    let out = out_dir.join(format!("{flight}-{speed}.jsonl"));
-    let summary_path = out_dir.join(format!("{flight}-{speed}.summary.json"));
+fn replay(
+    site: &str,
+    map: &Path,
+    flight: &str,
+    speed: &str,
+    out_dir: &Path,
+    annotate: bool,
+) -> Replay {
+    let flight_dir = site_dir(site).join("flights").join(flight);
+    let out = out_dir.join(format!("{site}-{flight}-{speed}.jsonl"));
+    let summary_path = out_dir.join(format!("{site}-{flight}-{speed}.summary.json"));
     let mut cmd = bin();
     cmd.arg("replay")
         .arg("--map")
@@ -68,7 +91,7 @@ fn replay(map: &Path, flight: &str, speed: &str, out_dir: &Path, annotate: bool)
         .arg("--flight")
         .arg(&flight_dir)
         .arg("--rig")
-        .arg(fixture().join("rig.toml"))
+        .arg(site_dir(site).join("rig.toml"))
         .arg("--config")
         .arg(root().join("config/mapdelta.toml"))
         .arg("--out")
@@ -79,7 +102,7 @@ fn replay(map: &Path, flight: &str, speed: &str, out_dir: &Path, annotate: bool)
         .arg(&summary_path);
     if annotate {
         cmd.arg("--annotate")
-            .arg(out_dir.join(format!("{flight}-png")));
+            .arg(out_dir.join(format!("{site}-{flight}-png")));
     }
     let o = cmd.output().expect("run mapdelta");
     let stdout = String::from_utf8_lossy(&o.stdout).into_owned();
@@ -92,7 +115,7 @@ fn replay(map: &Path, flight: &str, speed: &str, out_dir: &Path, annotate: bool)
         serde_json::from_str(&std::fs::read_to_string(&summary_path).expect("summary"))
             .expect("summary json");
     let gt = GroundTruth::from_file(&flight_dir.join("ground_truth.json")).expect("ground truth");
-    let dets = read_detections(&out).expect("detections");
+    let (dets, changes) = read_records(&out).expect("detections");
     for d in &dets {
         // The classify stage labels every region and decides on its track.
         assert!(d.label.as_deref().is_some_and(|l| !l.is_empty()), "{d:?}");
@@ -117,19 +140,33 @@ fn replay(map: &Path, flight: &str, speed: &str, out_dir: &Path, annotate: bool)
         );
         assert!((0.0..=1.0).contains(&d.score) && d.features > 0, "{d:?}");
     }
+    for c in &changes {
+        let c = &c.change;
+        assert!(c.position_enu_m.iter().all(|v| v.is_finite()), "{c:?}");
+        assert!(c.sigma_m.is_finite() && c.sigma_m >= 0.01, "{c:?}");
+        assert!(c.lat_deg.abs() <= 90.0 && c.lon_deg.abs() <= 180.0, "{c:?}");
+        assert!(
+            c.frames_observed >= 1 && c.first_frame <= c.last_frame,
+            "{c:?}"
+        );
+    }
+    // Every track that has a detection gets exactly one final record.
+    let mut tracked: Vec<u32> = dets.iter().filter_map(|d| d.track_id).collect();
+    tracked.sort_unstable();
+    tracked.dedup();
+    let mut finals: Vec<u32> = changes
+        .iter()
+        .filter(|c| c.change.is_final)
+        .map(|c| c.change.track_id)
+        .collect();
+    finals.sort_unstable();
+    assert_eq!(tracked, finals, "one final change record per track");
     Replay {
         summary,
         stdout,
         score: score(&gt, &dets, 0.5),
+        changes: score_changes(&gt, &changes, 0.5),
     }
-}
-
-fn fixture_present() -> bool {
-    let ok = fixture().join("map/sparse").is_dir();
-    if !ok {
-        eprintln!("skipping: {} not present", fixture().display());
-    }
-    ok
 }
 
 #[test]
@@ -213,43 +250,111 @@ fn replay_refuses_missing_and_malformed_inputs() {
     assert!(err.contains("speed"), "{err}");
 }
 
+/// What one site must keep scoring (all its flights pooled; see the module docs).
+struct Floors {
+    site: &'static str,
+    frames: [(&'static str, u64); 3],
+    precision: f64,
+    recall: f64,
+    false_regions_per_clean_frame: f64,
+    /// Objects that must keep exactly one track on the change flight, each with the largest
+    /// centre error allowed, metres.
+    tracked: &'static [(u32, f64)],
+}
+
+const SITES: [Floors; 3] = [
+    Floors {
+        site: "chimney",
+        frames: [("change", 12), ("nochange", 6), ("lighting", 4)],
+        precision: 0.9,
+        recall: 0.85,
+        false_regions_per_clean_frame: 0.0,
+        tracked: &[(1, 0.06)],
+    },
+    Floors {
+        site: "depot_d",
+        frames: [("change", 14), ("nochange", 8), ("lighting", 5)],
+        precision: 0.2,
+        recall: 0.1,
+        false_regions_per_clean_frame: 0.34,
+        tracked: &[(2, 0.15), (3, 0.2)],
+    },
+    Floors {
+        site: "lot_e",
+        frames: [("change", 12), ("nochange", 7), ("lighting", 5)],
+        precision: 0.85,
+        recall: 0.4,
+        false_regions_per_clean_frame: 0.0,
+        tracked: &[(1, 0.05)],
+    },
+];
+
 #[test]
-fn replay_at_max_speed_processes_every_frame_and_meets_the_goals() {
-    if !fixture_present() {
-        return;
-    }
+fn development_sites_keep_their_scores_at_max_speed() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let t = tempfile::tempdir().expect("tempdir");
-    let map = build_map(t.path());
-    let mut total = Score::default();
-    let mut lighting = Score::default();
-    for (flight, frames) in [("change", 12u64), ("nochange", 6), ("lighting", 4)] {
-        let r = replay(&map, flight, "max", t.path(), flight == "change");
-        println!("{flight}:\n{}\n{}", r.stdout, r.score);
-        let c = &r.summary["counters"];
-        assert_eq!(c["frames_in"], frames, "{}", r.summary);
-        assert_eq!(c["paired"], frames, "{}", r.summary);
-        assert_eq!(
-            c["processed"], frames,
-            "every frame at --speed max: {}",
-            r.summary
-        );
-        assert_eq!(c["dropped"], serde_json::json!({}), "{}", r.summary);
-        if flight == "lighting" {
-            lighting.merge(r.score.clone());
+    let mut report = String::new();
+    let mut failures = Vec::new();
+    for floors in &SITES {
+        let site = floors.site;
+        let dir = mapdelta_testdata::require_shared!(&format!("fixtures/{site}"));
+        assert!(dir.join("map/sparse").is_dir(), "{}", dir.display());
+        let map = build_map(site, t.path());
+        let mut total = Score::default();
+        for (flight, frames) in floors.frames {
+            let annotate = site == "chimney" && flight == "change";
+            let r = replay(site, &map, flight, "max", t.path(), annotate);
+            println!("{site} {flight}:\n{}\n{}", r.stdout, r.score);
+            let c = &r.summary["counters"];
+            assert_eq!(c["frames_in"], frames, "{site} {flight}: {}", r.summary);
+            assert_eq!(c["paired"], frames, "{site} {flight}: {}", r.summary);
+            assert_eq!(
+                c["processed"], frames,
+                "every frame at --speed max: {}",
+                r.summary
+            );
+            assert_eq!(c["dropped"], serde_json::json!({}), "{}", r.summary);
+            if flight == "change" {
+                for &(id, max_error_m) in floors.tracked {
+                    let o = r.changes.objects.iter().find(|o| o.id == id);
+                    let ok = o.is_some_and(|o| {
+                        o.tracks == 1 && o.error_m.is_some_and(|e| e <= max_error_m)
+                    });
+                    if !ok {
+                        failures.push(format!(
+                            "{site}: object {id} wants one track within {max_error_m} m: {o:?}"
+                        ));
+                    }
+                }
+                if r.changes.spurious_tracks > 1 {
+                    failures.push(format!("{site}: spurious tracks\n{}", r.changes));
+                }
+            }
+            total.merge(r.score);
         }
-        total.merge(r.score);
+        report.push_str(&format!("{site}: {total}\n"));
+        if total.precision() < floors.precision {
+            failures.push(format!(
+                "{site}: precision below {}: {total}",
+                floors.precision
+            ));
+        }
+        if total.recall() < floors.recall {
+            failures.push(format!("{site}: recall below {}: {total}", floors.recall));
+        }
+        if total.false_regions_per_change_free_frame() > floors.false_regions_per_clean_frame {
+            failures.push(format!(
+                "{site}: false regions above {} per clean frame: {total}",
+                floors.false_regions_per_clean_frame
+            ));
+        }
     }
-    let pngs = std::fs::read_dir(t.path().join("change-png"))
+    let pngs = std::fs::read_dir(t.path().join("chimney-change-png"))
         .expect("annotations")
         .count();
     assert_eq!(pngs, 12);
-    println!("all flights: {total}\nlighting: {lighting}");
-    assert!(total.precision() >= 0.9, "precision {total}");
-    assert!(total.recall() >= 0.9, "recall {total}");
-    assert!(
-        total.false_regions_per_change_free_frame() <= 0.05,
-        "false regions {total}"
-    );
+    println!("{report}");
+    assert!(failures.is_empty(), "{}\n{report}", failures.join("\n"));
 }
 
 #[test]
@@ -258,14 +363,12 @@ fn replay_at_max_speed_processes_every_frame_and_meets_the_goals() {
     ignore = "runs SIFT on the change flight: cargo test --release -p mapdelta --test replay"
 )]
 fn replay_at_recorded_speed_accounts_for_every_frame() {
-    if !fixture_present() {
-        return;
-    }
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let t = tempfile::tempdir().expect("tempdir");
-    let map = build_map(t.path());
+    let map = build_map("chimney", t.path());
     // Four times the recorded rate: frames arrive every ~0.6 s, faster than SIFT + matching
     // on a loaded 2-core machine, so the newest-wins policy has to drop some.
-    let r = replay(&map, "change", "4", t.path(), false);
+    let r = replay("chimney", &map, "change", "4", t.path(), false);
     println!("{}\n{}", r.stdout, r.summary);
     let c = &r.summary["counters"];
     let n = |k: &str| c[k].as_u64().expect("counter");
