@@ -20,10 +20,6 @@ fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-fn fixture() -> PathBuf {
-    site_dir("chimney")
-}
-
 fn site_dir(site: &str) -> PathBuf {
     mapdelta_testdata::shared_root().join("fixtures").join(site)
 }
@@ -180,7 +176,12 @@ fn replay_refuses_missing_and_malformed_inputs() {
             String::from_utf8_lossy(&o.stderr).into_owned(),
         )
     };
-    let flight = fixture().join("flights/change");
+    // A flight directory the source accepts (a header-only frames.csv, an empty tlog), so
+    // that each case below fails on the input it names, without ../shared.
+    let flight = d.join("empty-flight");
+    std::fs::create_dir_all(&flight).expect("mkdir");
+    std::fs::write(flight.join("frames.csv"), "seq,time_usec,filename\n").expect("write");
+    std::fs::write(flight.join("flight.tlog"), b"").expect("write");
     let rig = root().join("config/rig.toml");
     let out = d.join("o.jsonl");
     let missing_map = d.join("none.mdm");

@@ -10,14 +10,19 @@
 //!
 //! Only tests, benches and development tools use this crate; nothing in the daemon does.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Set (to anything but `0`) to make a missing `../shared` path a failure instead of a skip.
 pub const REQUIRE_ENV: &str = "MAPDELTA_REQUIRE_SHARED";
 
-/// The repository's root directory (the workspace).
+/// The repository's root directory (the workspace): two levels above the running test's
+/// crate (`CARGO_MANIFEST_DIR`, which `cargo test` and `cargo bench` set for the process),
+/// else above this crate as it was compiled.
 pub fn repo_root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+    let crate_dir = std::env::var_os("CARGO_MANIFEST_DIR")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")));
+    crate_dir.join("../..")
 }
 
 /// The `../shared` directory beside the repository (whether or not it exists).
@@ -66,7 +71,8 @@ mod tests {
 
     #[test]
     fn present_paths_are_returned_and_missing_ones_are_named() {
-        // The crate's own manifest exists under the repository root.
+        // The workspace manifest and this crate's are under the repository root.
+        assert!(repo_root().join("Cargo.toml").is_file());
         assert!(repo_root().join("crates/testdata/Cargo.toml").is_file());
         let missing = "no/such/path/for/mapdelta-testdata";
         if required() {
