@@ -305,6 +305,9 @@ pub struct Triangulated {
     pub point_world_m: [f64; 3],
     /// Its depth divided by the map surface's depth at that pixel.
     pub depth_ratio: f64,
+    /// Whether it is a seed: in front of the map surface and (with the free-space test) in
+    /// space the mapping cameras saw empty, with free space behind it.
+    pub seed: bool,
 }
 
 /// An object found in front of the map.
@@ -533,19 +536,20 @@ pub fn find_objects(
             pixel_px: pixel,
             point_world_m: [x.x, x.y, x.z],
             depth_ratio: depth / surface_depth,
+            seed: false,
         });
     }
 
     // Seeds, clustered in 3D.
-    let seeds: Vec<&Triangulated> = result
-        .triangulated
-        .iter()
-        .filter(|t| t.depth_ratio > cfg.front_ratio_min && t.depth_ratio < cfg.front_ratio_max)
-        .filter(|t| match (cfg.require_free_space, free_space) {
-            (true, Some(fs)) => seen_empty(fs, view.center_world_m, t.point_world_m, cfg),
-            _ => true,
-        })
-        .collect();
+    for t in &mut result.triangulated {
+        t.seed = t.depth_ratio > cfg.front_ratio_min
+            && t.depth_ratio < cfg.front_ratio_max
+            && match (cfg.require_free_space, free_space) {
+                (true, Some(fs)) => seen_empty(fs, view.center_world_m, t.point_world_m, cfg),
+                _ => true,
+            };
+    }
+    let seeds: Vec<&Triangulated> = result.triangulated.iter().filter(|t| t.seed).collect();
     let seed_points: Vec<[f64; 3]> = seeds.iter().map(|s| s.point_world_m).collect();
     let clustering = dbscan(
         &seed_points,
@@ -567,7 +571,6 @@ pub fn find_objects(
         .filter_map(|&s| projected.get(s))
         .filter_map(|p| map_positions.get(p.map_index as usize).copied())
         .collect();
-    let (w, h) = (camera.width_px() as f32, camera.height_px() as f32);
     let mut objects = Vec::new();
     for members in clustering.members() {
         let members: Vec<usize> = members.iter().map(|&k| k as usize).collect();
@@ -586,34 +589,9 @@ pub fn find_objects(
         centre /= members.len() as f64;
         let ground = support_height(&ground_points, &lo, &hi, &centre, cfg);
         lo.z = lo.z.min(ground);
-        let mut bbox = [
-            f32::INFINITY,
-            f32::INFINITY,
-            f32::NEG_INFINITY,
-            f32::NEG_INFINITY,
-        ];
-        for corner in 0..8u8 {
-            let p = Vector3::new(
-                if corner & 1 == 0 { lo.x } else { hi.x },
-                if corner & 2 == 0 { lo.y } else { hi.y },
-                if corner & 4 == 0 { lo.z } else { hi.z },
-            );
-            if let Some(px) = camera.project(&(r_a * p + t_a)) {
-                bbox[0] = bbox[0].min(px.x as f32);
-                bbox[1] = bbox[1].min(px.y as f32);
-                bbox[2] = bbox[2].max(px.x as f32);
-                bbox[3] = bbox[3].max(px.y as f32);
-            }
-        }
-        let bbox = [
-            bbox[0].max(0.0),
-            bbox[1].max(0.0),
-            bbox[2].min(w),
-            bbox[3].min(h),
-        ];
-        if !(bbox[2] > bbox[0] && bbox[3] > bbox[1]) {
+        let Some(bbox) = project_box(camera, &view.cam_from_world, &lo, &hi) else {
             continue;
-        }
+        };
         let mut feature_indices: Vec<u32> =
             members.iter().map(|&k| seeds[k].feature_index).collect();
         feature_indices.sort_unstable();
@@ -718,6 +696,46 @@ fn merge_overlapping(mut objects: Vec<ObjectRegion>, min_iou: f32) -> Vec<Object
         a.feature_indices.extend(b.feature_indices);
         a.feature_indices.sort_unstable();
     }
+}
+
+/// The image box of the world-axis-aligned 3D box `lo..hi` (ENU metres) seen from
+/// `cam_from_world`: the hull of its projected corners (corners behind the camera are left
+/// out), clipped to the image; `None` when nothing of it is in the image.
+pub fn project_box(
+    camera: &Camera,
+    cam_from_world: &CamFromWorld,
+    lo: &Vector3<f64>,
+    hi: &Vector3<f64>,
+) -> Option<[f32; 4]> {
+    let r = cam_from_world.rotation_matrix().into_inner();
+    let t = cam_from_world.translation;
+    let mut bbox = [
+        f32::INFINITY,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        f32::NEG_INFINITY,
+    ];
+    for corner in 0..8u8 {
+        let p = Vector3::new(
+            if corner & 1 == 0 { lo.x } else { hi.x },
+            if corner & 2 == 0 { lo.y } else { hi.y },
+            if corner & 4 == 0 { lo.z } else { hi.z },
+        );
+        if let Some(px) = camera.project(&(r * p + t)) {
+            bbox[0] = bbox[0].min(px.x as f32);
+            bbox[1] = bbox[1].min(px.y as f32);
+            bbox[2] = bbox[2].max(px.x as f32);
+            bbox[3] = bbox[3].max(px.y as f32);
+        }
+    }
+    let (w, h) = (camera.width_px() as f32, camera.height_px() as f32);
+    let bbox = [
+        bbox[0].max(0.0),
+        bbox[1].max(0.0),
+        bbox[2].min(w),
+        bbox[3].min(h),
+    ];
+    (bbox[2] > bbox[0] && bbox[3] > bbox[1]).then_some(bbox)
 }
 
 /// Height of the surface under a cluster of seeds whose 3D box is `lo..hi` (mean `centre`):

@@ -17,7 +17,9 @@
 //!
 //! Association: an object joins the track whose fused centre is nearest to its own centre,
 //! within `gate_m`; otherwise it starts a track. Several objects of one frame may join the
-//! same track (one physical object split in two by the clustering).
+//! same track (one physical object split in two by the clustering). A caller that found an
+//! object by looking for a known track (its seeds inside the track's box,
+//! [`TrackEstimate::box_world_m`]) adds it with [`ChangeTracker::extend`].
 //!
 //! Units: world (the map's ENU frame) metres throughout.
 
@@ -39,6 +41,14 @@ pub struct TrackConfig {
     pub max_points: usize,
     /// Tracks kept (the least recently seen is forgotten first).
     pub max_tracks: usize,
+    /// A track seen in at least this many frames is looked for in later frames that did not
+    /// find it by clustering (0: never).
+    pub redetect_min_frames: u32,
+    /// Seeds that must lie inside the track's box (widened by `redetect_margin_m`) for such a
+    /// frame to count as seeing it.
+    pub redetect_min_seeds: usize,
+    /// Margin added to the track's box on every side for that test, metres.
+    pub redetect_margin_m: f64,
 }
 
 impl Default for TrackConfig {
@@ -49,6 +59,9 @@ impl Default for TrackConfig {
             extent_quantile: 0.1,
             max_points: 4096,
             max_tracks: 256,
+            redetect_min_frames: 2,
+            redetect_min_seeds: 3,
+            redetect_margin_m: 0.05,
         }
     }
 }
@@ -82,6 +95,20 @@ impl TrackConfig {
                 "TrackConfig::extent_quantile",
                 self.extent_quantile.to_string(),
                 "must be in [0, 0.5)",
+            );
+        }
+        if !(self.redetect_margin_m.is_finite() && self.redetect_margin_m >= 0.0) {
+            return bad(
+                "TrackConfig::redetect_margin_m",
+                self.redetect_margin_m.to_string(),
+                "must be finite and >= 0",
+            );
+        }
+        if self.redetect_min_seeds == 0 {
+            return bad(
+                "TrackConfig::redetect_min_seeds",
+                "0".into(),
+                "must be >= 1",
             );
         }
         if self.max_points == 0 {
@@ -182,29 +209,16 @@ impl ChangeTracker {
             let Some((index, centre)) = join else {
                 continue;
             };
-            let Some(t) = self.tracks.get_mut(*index) else {
-                continue;
-            };
-            t.points.extend(
-                finite_points(o.seeds_world_m)
-                    .into_iter()
-                    .map(|p| (p, frame)),
-            );
-            if o.support_height_m.is_finite() {
-                t.supports.push(o.support_height_m);
+            if let Some(t) = self.tracks.get_mut(*index) {
+                t.add(frame, o, *centre);
             }
-            t.frame_centres.push(*centre);
             if !touched.contains(index) {
                 touched.push(*index);
             }
         }
         for &i in &touched {
             if let Some(t) = self.tracks.get_mut(i) {
-                let excess = t.points.len().saturating_sub(self.cfg.max_points);
-                t.points.drain(..excess);
-                t.estimate.frames_observed += 1;
-                t.estimate.last_frame = frame;
-                refresh(t, &self.cfg);
+                t.close_frame(frame, &self.cfg);
             }
         }
         let ids: Vec<Option<u32>> = joins
@@ -213,6 +227,35 @@ impl ChangeTracker {
             .collect();
         self.forget_oldest();
         ids
+    }
+
+    /// Adds frame `frame`'s observation of an object to track `track_id` directly (an object
+    /// found by looking for the track rather than by association); false when the track is
+    /// not kept, was already updated by `frame`, or the observation has no finite seed.
+    pub fn extend(&mut self, track_id: u32, frame: u32, object: &Observation<'_>) -> bool {
+        let seeds = finite_points(object.seeds_world_m);
+        let Some(centre) = centre_of(&seeds, &[object.support_height_m], self.cfg.extent_quantile)
+        else {
+            return false;
+        };
+        let cfg = self.cfg.clone();
+        match self
+            .tracks
+            .iter_mut()
+            .find(|t| t.estimate.track_id == track_id)
+        {
+            Some(t) if t.estimate.frames_observed == 0 || t.estimate.last_frame != frame => {
+                t.add(frame, object, centre);
+                t.close_frame(frame, &cfg);
+                true
+            }
+            _ => false,
+        }
+    }
+
+    /// Its parameters.
+    pub fn config(&self) -> &TrackConfig {
+        &self.cfg
     }
 
     /// The current estimate of track `track_id`, if it is still kept.
@@ -263,6 +306,45 @@ impl ChangeTracker {
                 None => break,
             }
         }
+    }
+}
+
+impl TrackState {
+    /// One object's seeds, support and centre of `frame` (the estimate is refreshed by
+    /// [`TrackState::close_frame`]).
+    fn add(&mut self, frame: u32, o: &Observation<'_>, centre: [f64; 3]) {
+        self.points.extend(
+            finite_points(o.seeds_world_m)
+                .into_iter()
+                .map(|p| (p, frame)),
+        );
+        if o.support_height_m.is_finite() {
+            self.supports.push(o.support_height_m);
+        }
+        self.frame_centres.push(centre);
+    }
+
+    /// Counts `frame` as observed, drops the oldest seeds beyond the cap, refreshes the
+    /// estimate.
+    fn close_frame(&mut self, frame: u32, cfg: &TrackConfig) {
+        let excess = self.points.len().saturating_sub(cfg.max_points);
+        self.points.drain(..excess);
+        self.estimate.frames_observed += 1;
+        self.estimate.last_frame = frame;
+        refresh(self, cfg);
+    }
+}
+
+impl TrackEstimate {
+    /// The object's world-axis-aligned box, ENU metres: `(low corner, high corner)`, from
+    /// the support up (the centre +- half the extent).
+    pub fn box_world_m(&self) -> ([f64; 3], [f64; 3]) {
+        let p = self.position_enu_m;
+        let e = self.extent_m;
+        (
+            std::array::from_fn(|k| p[k] - e[k] / 2.0),
+            std::array::from_fn(|k| p[k] + e[k] / 2.0),
+        )
     }
 }
 
@@ -484,6 +566,36 @@ mod tests {
     }
 
     #[test]
+    fn a_track_is_extended_once_per_frame_and_keeps_its_box() {
+        let centre = [2.0, 1.0, 0.15];
+        let size = [0.3; 3];
+        let mut tracker = ChangeTracker::new(TrackConfig::default()).expect("config");
+        let a = visible_faces(centre, size, [1.0, -1.0, 1.0]);
+        let id = tracker.observe(
+            0,
+            &[Observation {
+                seeds_world_m: &a,
+                support_height_m: 0.0,
+            }],
+        )[0]
+        .expect("a track");
+        let (lo, hi) = tracker.get(id).expect("kept").box_world_m();
+        assert!(lo[2].abs() < 1e-9, "the box starts at the support: {lo:?}");
+        assert!((hi[2] - 0.3).abs() < 0.02, "{hi:?}");
+        let b = visible_faces(centre, size, [-1.0, 1.0, 1.0]);
+        let obs = Observation {
+            seeds_world_m: &b,
+            support_height_m: 0.0,
+        };
+        assert!(tracker.extend(id, 1, &obs));
+        assert!(!tracker.extend(id, 1, &obs), "frame 1 is counted once");
+        assert!(!tracker.extend(id + 1, 2, &obs), "no such track");
+        let e = tracker.get(id).expect("kept");
+        assert_eq!((e.frames_observed, e.last_frame), (2, 1));
+        assert!(distance(&e.position_enu_m, &centre) < 0.02, "{e:?}");
+    }
+
+    #[test]
     fn invalid_configs_are_named() {
         for (cfg, field) in [
             (
@@ -520,6 +632,20 @@ mod tests {
                     ..TrackConfig::default()
                 },
                 "max_tracks",
+            ),
+            (
+                TrackConfig {
+                    redetect_min_seeds: 0,
+                    ..TrackConfig::default()
+                },
+                "redetect_min_seeds",
+            ),
+            (
+                TrackConfig {
+                    redetect_margin_m: -0.1,
+                    ..TrackConfig::default()
+                },
+                "redetect_margin_m",
             ),
         ] {
             let err = ChangeTracker::new(cfg).expect_err("invalid");

@@ -12,14 +12,14 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
-use mapdelta_change::{ChangeTracker, Observation, TrackConfig, TrackEstimate};
+use mapdelta_change::{TrackConfig, TrackEstimate};
 use mapdelta_geom::geodesy::LocalTangentFrame;
 use nalgebra::Vector3;
 
 use crate::counters::Stage;
 use crate::labels::Labeller;
 use crate::multiview::ParallaxWindow;
-use crate::sink::{ChangeOut, FrameResult};
+use crate::sink::ChangeOut;
 use crate::stages::{draw_boxes, Detector, FrameWithImage};
 use crate::worker::Computed;
 
@@ -29,7 +29,6 @@ use crate::worker::Computed;
 pub struct Finisher<D: AsRef<[u8]>> {
     det: Arc<Detector<D>>,
     window: ParallaxWindow,
-    tracker: ChangeTracker,
     enu: LocalTangentFrame,
     labeller: Option<Labeller>,
     annotate: bool,
@@ -47,8 +46,7 @@ impl<D: AsRef<[u8]>> Finisher<D> {
         let enu = LocalTangentFrame::new(det.map.origin());
         Ok(Self {
             det,
-            window: ParallaxWindow::default(),
-            tracker: ChangeTracker::new(tracks)?,
+            window: ParallaxWindow::new(tracks)?,
             enu,
             labeller,
             annotate,
@@ -71,43 +69,13 @@ impl<D: AsRef<[u8]>> Finisher<D> {
         let last = self.window.flush(&self.det)?;
         let mut last = self.label_and_annotate(last);
         last.result.changes = self
-            .tracker
+            .window
+            .tracker()
             .tracks()
             .filter(|t| t.frames_observed > 0)
             .map(|t| self.change_out(t, true))
             .collect();
         Some(last)
-    }
-
-    /// Puts the regions with 3D seeds into change tracks (sets `track_id`); returns the
-    /// tracks this frame updated.
-    fn track(&mut self, result: &mut FrameResult) -> Vec<u32> {
-        let with_seeds: Vec<usize> = (0..result.regions.len())
-            .filter(|&i| !result.regions[i].seed_points_world_m.is_empty())
-            .collect();
-        let observations: Vec<Observation<'_>> = with_seeds
-            .iter()
-            .map(|&i| {
-                let r = &result.regions[i];
-                Observation {
-                    seeds_world_m: &r.seed_points_world_m,
-                    support_height_m: r.support_height_m.unwrap_or(f64::NAN),
-                }
-            })
-            .collect();
-        let ids = self.tracker.observe(result.seq, &observations);
-        let mut touched = Vec::new();
-        for (&i, id) in with_seeds.iter().zip(ids) {
-            if let Some(r) = result.regions.get_mut(i) {
-                r.track_id = id;
-            }
-            if let Some(id) = id {
-                if !touched.contains(&id) {
-                    touched.push(id);
-                }
-            }
-        }
-        touched
     }
 
     fn change_out(&self, t: &TrackEstimate, is_final: bool) -> ChangeOut {
@@ -142,7 +110,9 @@ impl<D: AsRef<[u8]>> Finisher<D> {
             mut result,
             rgb: image,
         } = frame;
-        let touched = self.track(&mut result);
+        let mut touched: Vec<u32> = result.regions.iter().filter_map(|r| r.track_id).collect();
+        touched.sort_unstable();
+        touched.dedup();
         if let (Some(l), Some(rgb)) = (self.labeller.as_mut(), image.as_ref()) {
             result
                 .times
@@ -150,7 +120,7 @@ impl<D: AsRef<[u8]>> Finisher<D> {
         }
         result.changes = touched
             .iter()
-            .filter_map(|&id| self.tracker.get(id))
+            .filter_map(|&id| self.window.tracker().get(id))
             .map(|t| self.change_out(t, false))
             .collect();
         let annotated = match image {

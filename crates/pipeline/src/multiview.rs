@@ -1,6 +1,8 @@
 //! The multi-view stage: each processed frame waits (one frame) for its successor, then its
 //! detections come from the multi-view test ([`mapdelta_change::parallax`]) against the
-//! previous and the next processed frame.
+//! previous and the next processed frame; its objects join change tracks
+//! ([`mapdelta_change::track`]), and established tracks it did not find by clustering are
+//! looked for by their 3D boxes.
 //!
 //! Invariants: frames leave in the order they were processed; every frame pushed leaves
 //! exactly once (from [`ParallaxWindow::push`] when the next frame arrives, or from
@@ -13,8 +15,10 @@
 use std::time::Instant;
 
 use image::RgbImage;
-use mapdelta_change::parallax::{find_objects, View};
+use mapdelta_change::parallax::{find_objects, project_box, ParallaxResult, View};
+use mapdelta_change::{ChangeError, ChangeTracker, Observation, TrackConfig, TrackEstimate};
 use mapdelta_detect::ProjectedPoint;
+use nalgebra::Vector3;
 
 use crate::counters::{micros, Stage};
 use crate::sink::{FrameResult, RegionOut};
@@ -39,15 +43,30 @@ impl HeldFrame {
     }
 }
 
-/// The frames the multi-view test still needs: the last one that left (as a neighbour) and
-/// the one waiting for its successor.
-#[derive(Debug, Default)]
+/// The frames the multi-view test still needs (the last one that left, as a neighbour, and
+/// the one waiting for its successor) and the change tracks its objects joined.
+#[derive(Debug)]
 pub struct ParallaxWindow {
     previous: Option<(View, u64)>,
     pending: Option<HeldFrame>,
+    tracker: ChangeTracker,
 }
 
 impl ParallaxWindow {
+    /// An empty window whose objects join change tracks with `tracks`.
+    pub fn new(tracks: TrackConfig) -> Result<Self, ChangeError> {
+        Ok(Self {
+            previous: None,
+            pending: None,
+            tracker: ChangeTracker::new(tracks)?,
+        })
+    }
+
+    /// The change tracks so far.
+    pub fn tracker(&self) -> &ChangeTracker {
+        &self.tracker
+    }
+
     /// Adds the newest processed frame; returns the frame before it, now complete.
     pub fn push<D: AsRef<[u8]>>(
         &mut self,
@@ -118,23 +137,14 @@ impl ParallaxWindow {
                         .objects
                         .iter()
                         .map(|o| {
-                            let b = o.bbox_px;
-                            let area = ((b[2] - b[0]) * (b[3] - b[1])).max(1.0);
-                            let features = view.unmatched_in(&b);
-                            RegionOut {
-                                position_enu_m: Some(o.center_world_m),
-                                seeds: Some(o.seeds),
-                                seed_points_world_m: o.seed_points_world_m.clone(),
-                                support_height_m: Some(o.support_height_m),
-                                ..RegionOut::new(
-                                    b,
-                                    features,
-                                    o.score,
-                                    features as f32 * 1000.0 / area,
-                                )
-                            }
+                            let mut r = region(&view, o.bbox_px, o.score, o.seeds);
+                            r.position_enu_m = Some(o.center_world_m);
+                            r.seed_points_world_m = o.seed_points_world_m.clone();
+                            r.support_height_m = Some(o.support_height_m);
+                            r
                         })
                         .collect();
+                    self.track(det, &view, &found, &mut result);
                 }
                 Err(e) => {
                     // A config error is caught at start; keep the frame, without regions.
@@ -146,5 +156,105 @@ impl ParallaxWindow {
         result.times.add(Stage::Parallax, micros(t.elapsed()));
         self.previous = Some((view, now_us));
         FrameWithImage { result, rgb }
+    }
+
+    /// Puts the frame's objects into change tracks (sets their `track_id`), then looks for
+    /// every established track the clustering did not find: when enough of this frame's
+    /// seeds lie inside the track's 3D box, the box's image is a region of the track too
+    /// (`[change.track] redetect_*`; `docs/change-score.md`, "Change tracks").
+    fn track<D: AsRef<[u8]>>(
+        &mut self,
+        det: &Detector<D>,
+        view: &View,
+        found: &ParallaxResult,
+        result: &mut FrameResult,
+    ) {
+        let observations: Vec<Observation<'_>> = result
+            .regions
+            .iter()
+            .map(|r| Observation {
+                seeds_world_m: &r.seed_points_world_m,
+                support_height_m: r.support_height_m.unwrap_or(f64::NAN),
+            })
+            .collect();
+        let ids = self.tracker.observe(result.seq, &observations);
+        for (r, id) in result.regions.iter_mut().zip(&ids) {
+            r.track_id = *id;
+        }
+        let cfg = self.tracker.config().clone();
+        if cfg.redetect_min_frames == 0 {
+            return;
+        }
+        let wanted: Vec<TrackEstimate> = self
+            .tracker
+            .tracks()
+            .filter(|t| {
+                t.frames_observed >= cfg.redetect_min_frames && !ids.contains(&Some(t.track_id))
+            })
+            .cloned()
+            .collect();
+        for track in wanted {
+            let (id, centre) = (track.track_id, track.position_enu_m);
+            let (lo, hi) = track.box_world_m();
+            let m = cfg.redetect_margin_m;
+            let inside = |p: &[f64; 3]| {
+                (0..2).all(|k| p[k] >= lo[k] - m && p[k] <= hi[k] + m)
+                    && p[2] > lo[2]
+                    && p[2] <= hi[2] + m
+            };
+            let seeds: Vec<[f64; 3]> = found
+                .triangulated
+                .iter()
+                .filter(|t| t.seed && inside(&t.point_world_m))
+                .map(|t| t.point_world_m)
+                .collect();
+            if seeds.len() < cfg.redetect_min_seeds {
+                continue;
+            }
+            let (lo_v, hi_v) = (Vector3::from(lo), Vector3::from(hi));
+            let Some(bbox) = project_box(&det.camera, &view.cam_from_world, &lo_v, &hi_v) else {
+                continue;
+            };
+            let in_box = found
+                .triangulated
+                .iter()
+                .filter(|t| {
+                    t.pixel_px[0] >= bbox[0]
+                        && t.pixel_px[0] < bbox[2]
+                        && t.pixel_px[1] >= bbox[1]
+                        && t.pixel_px[1] < bbox[3]
+                })
+                .count();
+            let score = seeds.len() as f32 / in_box.max(seeds.len()) as f32;
+            let support = lo[2];
+            let added = self.tracker.extend(
+                id,
+                result.seq,
+                &Observation {
+                    seeds_world_m: &seeds,
+                    support_height_m: support,
+                },
+            );
+            if !added {
+                continue;
+            }
+            let mut r = region(view, bbox, score, seeds.len());
+            r.position_enu_m = Some(centre);
+            r.track_id = Some(id);
+            r.support_height_m = Some(support);
+            r.seed_points_world_m = seeds;
+            result.regions.push(r);
+        }
+    }
+}
+
+/// A multi-view region of `view` with box `bbox_px`: its unmatched features and their density.
+fn region(view: &View, bbox_px: [f32; 4], score: f32, seeds: usize) -> RegionOut {
+    let b = bbox_px;
+    let area = ((b[2] - b[0]) * (b[3] - b[1])).max(1.0);
+    let features = view.unmatched_in(&b);
+    RegionOut {
+        seeds: Some(seeds),
+        ..RegionOut::new(b, features, score, features as f32 * 1000.0 / area)
     }
 }
