@@ -23,6 +23,7 @@ const BOOT_OFFSET_US: i64 = 1_717_254_161_121_000;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn udpout_timesync_round_trips_recover_the_offset_and_requests_are_answered() {
+    mapdelta_testdata::require_shared!("fixtures/chimney");
     let peer = UdpSocket::bind("127.0.0.1:0").await.expect("bind");
     let port = peer.local_addr().expect("addr").port();
     let link = timeout(
