@@ -49,6 +49,9 @@ pub struct TrackConfig {
     pub redetect_min_seeds: usize,
     /// Margin added to the track's box on every side for that test, metres.
     pub redetect_margin_m: f64,
+    /// A region of an established track (`redetect_min_frames`) is boxed by the image of the
+    /// track's 3D box rather than by this frame's seeds alone (used by the pipeline).
+    pub boxes_from_tracks: bool,
 }
 
 impl Default for TrackConfig {
@@ -62,6 +65,7 @@ impl Default for TrackConfig {
             redetect_min_frames: 2,
             redetect_min_seeds: 3,
             redetect_margin_m: 0.05,
+            boxes_from_tracks: true,
         }
     }
 }

@@ -182,9 +182,70 @@ impl ParallaxWindow {
             r.track_id = *id;
         }
         let cfg = self.tracker.config().clone();
-        if cfg.redetect_min_frames == 0 {
-            return;
+        if cfg.redetect_min_frames > 0 {
+            self.redetect(det, view, found, result, &ids);
         }
+        if cfg.boxes_from_tracks {
+            self.boxes_from_tracks(det, view, result);
+        }
+    }
+
+    /// The image box of each region whose track is established (`redetect_min_frames`
+    /// frames): the track's fused 3D box, seen from this frame, replaces the box of this
+    /// frame's seeds (one side of the object); regions of one track become one.
+    fn boxes_from_tracks<D: AsRef<[u8]>>(
+        &self,
+        det: &Detector<D>,
+        view: &View,
+        result: &mut FrameResult,
+    ) {
+        let min_frames = self.tracker.config().redetect_min_frames.max(1);
+        let mut out: Vec<RegionOut> = Vec::with_capacity(result.regions.len());
+        for mut r in std::mem::take(&mut result.regions) {
+            let track = r.track_id.and_then(|id| self.tracker.get(id));
+            if let Some(t) = track.filter(|t| t.frames_observed >= min_frames) {
+                let (lo, hi) = t.box_world_m();
+                if let Some(b) = project_box(
+                    &det.camera,
+                    &view.cam_from_world,
+                    &Vector3::from(lo),
+                    &Vector3::from(hi),
+                ) {
+                    let seeds = r.seeds.unwrap_or(0);
+                    let mut merged = region(view, b, r.score, seeds);
+                    merged.position_enu_m = r.position_enu_m;
+                    merged.track_id = r.track_id;
+                    merged.support_height_m = r.support_height_m;
+                    merged.seed_points_world_m = std::mem::take(&mut r.seed_points_world_m);
+                    r = merged;
+                }
+            }
+            match out
+                .iter_mut()
+                .find(|o| o.track_id.is_some() && o.track_id == r.track_id)
+            {
+                Some(o) => {
+                    o.seeds = Some(o.seeds.unwrap_or(0) + r.seeds.unwrap_or(0));
+                    o.score = o.score.max(r.score);
+                    o.seed_points_world_m.extend(r.seed_points_world_m);
+                }
+                None => out.push(r),
+            }
+        }
+        result.regions = out;
+    }
+
+    /// Looks for the established tracks that no object of this frame joined (`joined`).
+    fn redetect<D: AsRef<[u8]>>(
+        &mut self,
+        det: &Detector<D>,
+        view: &View,
+        found: &ParallaxResult,
+        result: &mut FrameResult,
+        joined: &[Option<u32>],
+    ) {
+        let cfg = self.tracker.config().clone();
+        let ids = joined;
         let wanted: Vec<TrackEstimate> = self
             .tracker
             .tracks()
