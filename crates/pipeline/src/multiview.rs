@@ -7,8 +7,11 @@
 //! Invariants: frames leave in the order they were processed; every frame pushed leaves
 //! exactly once (from [`ParallaxWindow::push`] when the next frame arrives, or from
 //! [`ParallaxWindow::flush`] at the end of the stream); a neighbour further than
-//! `max_neighbour_gap_us` away in exposure time is not used. The window holds at most two
-//! frames' features (a few MB) and, when classifying or annotating, one decoded image. It is
+//! `max_neighbour_gap_us` away in exposure time is not used; the earlier neighbour is the most
+//! recent of the last [`HISTORY`] frames that is at least `min_baseline_m` away in pose (a
+//! hovering drone's previous frame is too close to triangulate). The window holds at most
+//! `HISTORY + 2` frames' features (a few MB) and, when classifying or annotating, one decoded
+//! image. It is
 //! one ordered stage after the compute workers (`crate::finish`), so with several workers
 //! the neighbours are still the previous and the next frame in processing order.
 
@@ -47,16 +50,21 @@ impl HeldFrame {
 /// the one waiting for its successor) and the change tracks its objects joined.
 #[derive(Debug)]
 pub struct ParallaxWindow {
-    previous: Option<(View, u64)>,
+    /// The last frames that left, oldest first, at most [`HISTORY`].
+    previous: std::collections::VecDeque<(View, u64)>,
     pending: Option<HeldFrame>,
     tracker: ChangeTracker,
 }
+
+/// Frames kept as earlier neighbours: a frame whose previous frame is too close in pose
+/// (hovering) uses the most recent of these that is far enough.
+pub const HISTORY: usize = 4;
 
 impl ParallaxWindow {
     /// An empty window whose objects join change tracks with `tracks`.
     pub fn new(tracks: TrackConfig) -> Result<Self, ChangeError> {
         Ok(Self {
-            previous: None,
+            previous: std::collections::VecDeque::with_capacity(HISTORY),
             pending: None,
             tracker: ChangeTracker::new(tracks)?,
         })
@@ -103,11 +111,18 @@ impl ParallaxWindow {
         let now_us = result.exposure_boot_us;
         let max_gap = det.max_neighbour_gap_us;
         let near = |time_us: u64| now_us.abs_diff(time_us) <= max_gap;
+        let min_baseline_m = det.parallax.as_ref().map_or(0.0, |c| c.min_baseline_m);
         let mut neighbours: Vec<&View> = Vec::with_capacity(2);
-        if let Some((v, time_us)) = &self.previous {
-            if near(*time_us) {
-                neighbours.push(v);
-            }
+        let earlier = earlier_neighbour(
+            self.previous
+                .iter()
+                .map(|(v, time_us)| (v.center_world_m, *time_us)),
+            (view.center_world_m, now_us),
+            max_gap,
+            min_baseline_m,
+        );
+        if let Some((v, _)) = earlier.and_then(|i| self.previous.get(i)) {
+            neighbours.push(v);
         }
         if let Some((v, time_us)) = next {
             if near(time_us) {
@@ -154,7 +169,10 @@ impl ParallaxWindow {
             }
         }
         result.times.add(Stage::Parallax, micros(t.elapsed()));
-        self.previous = Some((view, now_us));
+        if self.previous.len() >= HISTORY {
+            self.previous.pop_front();
+        }
+        self.previous.push_back((view, now_us));
         FrameWithImage { result, rgb }
     }
 
@@ -309,6 +327,24 @@ impl ParallaxWindow {
     }
 }
 
+/// Index (oldest first) of the earlier frame to triangulate against: the most recent of
+/// `previous` (camera centre, exposure µs) within `max_gap_us` of `now` and at least
+/// `min_baseline_m` from its camera centre.
+fn earlier_neighbour(
+    previous: impl DoubleEndedIterator<Item = (Vector3<f64>, u64)> + ExactSizeIterator,
+    now: (Vector3<f64>, u64),
+    max_gap_us: u64,
+    min_baseline_m: f64,
+) -> Option<usize> {
+    let n = previous.len();
+    previous
+        .rev()
+        .position(|(centre, time_us)| {
+            now.1.abs_diff(time_us) <= max_gap_us && (centre - now.0).norm() >= min_baseline_m
+        })
+        .map(|k| n - 1 - k)
+}
+
 /// A multi-view region of `view` with box `bbox_px`: its unmatched features and their density.
 fn region(view: &View, bbox_px: [f32; 4], score: f32, seeds: usize) -> RegionOut {
     let b = bbox_px;
@@ -317,5 +353,42 @@ fn region(view: &View, bbox_px: [f32; 4], score: f32, seeds: usize) -> RegionOut
     RegionOut {
         seeds: Some(seeds),
         ..RegionOut::new(b, features, score, features as f32 * 1000.0 / area)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_earlier_neighbour_is_the_latest_far_enough_frame_in_the_gap() {
+        let at = |x: f64, t: u64| (Vector3::new(x, 0.0, 2.0), t);
+        let now = at(1.0, 10_000_000);
+        // Moving: the previous frame.
+        let moving = [at(-1.0, 7_000_000), at(0.0, 8_000_000)];
+        assert_eq!(
+            earlier_neighbour(moving.into_iter(), now, 5_000_000, 0.1),
+            Some(1)
+        );
+        // Hovering since the first frame: the last frames are too close, the first is not.
+        let hover = [
+            at(0.0, 6_000_000),
+            at(0.98, 7_000_000),
+            at(0.99, 8_000_000),
+            at(1.0, 9_000_000),
+        ];
+        assert_eq!(
+            earlier_neighbour(hover.into_iter(), now, 5_000_000, 0.1),
+            Some(0)
+        );
+        // The far one is outside the time gap: no earlier neighbour (a lone frame).
+        assert_eq!(
+            earlier_neighbour(hover.into_iter(), now, 3_500_000, 0.1),
+            None
+        );
+        assert_eq!(
+            earlier_neighbour(std::iter::empty(), now, 5_000_000, 0.1),
+            None
+        );
     }
 }
