@@ -85,6 +85,9 @@ pub struct ParallaxConfig {
     pub free_behind_m: f64,
     /// Share of the segment behind a seed that must lie in free voxels, in [0, 1].
     pub free_behind_share: f32,
+    /// A cluster whose seeds' middle principal standard deviation is below this (metres) is
+    /// a line, not an object: an occluding edge triangulated in front of itself.
+    pub min_cluster_width_m: f64,
 }
 
 impl Default for ParallaxConfig {
@@ -111,6 +114,7 @@ impl Default for ParallaxConfig {
             require_free_space: true,
             free_behind_m: 0.1,
             free_behind_share: 0.75,
+            min_cluster_width_m: 0.02,
         }
     }
 }
@@ -196,6 +200,13 @@ impl ParallaxConfig {
             return bad(
                 "ParallaxConfig::min_baseline_m",
                 self.min_baseline_m.to_string(),
+                "must be finite and >= 0",
+            );
+        }
+        if !(self.min_cluster_width_m.is_finite() && self.min_cluster_width_m >= 0.0) {
+            return bad(
+                "ParallaxConfig::min_cluster_width_m",
+                self.min_cluster_width_m.to_string(),
                 "must be finite and >= 0",
             );
         }
@@ -587,6 +598,11 @@ pub fn find_objects(
             centre += p;
         }
         centre /= members.len() as f64;
+        if cluster_width_m(&members, &seed_points, &centre) < cfg.min_cluster_width_m {
+            // A line of seeds: an occluding edge (features on a silhouette slide along it
+            // between views and triangulate in front of it), not a surface.
+            continue;
+        }
         let ground = support_height(&ground_points, &lo, &hi, &centre, cfg);
         lo.z = lo.z.min(ground);
         let Some(bbox) = project_box(camera, &view.cam_from_world, &lo, &hi) else {
@@ -696,6 +712,22 @@ fn merge_overlapping(mut objects: Vec<ObjectRegion>, min_iou: f32) -> Vec<Object
         a.feature_indices.extend(b.feature_indices);
         a.feature_indices.sort_unstable();
     }
+}
+
+/// The middle principal standard deviation of a cluster's seeds (metres): about a third of
+/// the smaller side of the surface they cover; near zero for seeds along a line.
+fn cluster_width_m(members: &[usize], points: &[[f64; 3]], centre: &Vector3<f64>) -> f64 {
+    let mut cov = Matrix3::zeros();
+    for &k in members {
+        if let Some(p) = points.get(k) {
+            let d = Vector3::from(*p) - centre;
+            cov += d * d.transpose();
+        }
+    }
+    cov /= members.len().max(1) as f64;
+    let mut eig: Vec<f64> = cov.symmetric_eigenvalues().iter().copied().collect();
+    eig.sort_by(f64::total_cmp);
+    eig.get(1).map_or(0.0, |v| v.max(0.0).sqrt())
 }
 
 /// The image box of the world-axis-aligned 3D box `lo..hi` (ENU metres) seen from
@@ -1159,6 +1191,57 @@ mod tests {
             foot.y,
             ground.y
         );
+    }
+
+    /// Features along a vertical line in front of the ground (what an occluding edge gives
+    /// when its silhouette features triangulate in front of it) cluster in 3D but are a line,
+    /// not an object; the same features spread over a surface are one.
+    #[test]
+    fn seeds_along_a_line_are_not_an_object() {
+        let cam = camera();
+        let target = Vector3::new(0.5, 0.5, 0.0);
+        let pose_a = look_at(Vector3::new(0.5, -2.5, 2.5), target);
+        let pose_b = look_at(Vector3::new(1.4, -2.3, 2.5), target);
+        let mut rng = Lcg(5);
+        let descriptor = |rng: &mut Lcg| {
+            let mut d = [0u8; 128];
+            for v in d.iter_mut() {
+                *v = (rng.next() * 60.0) as u8;
+            }
+            d
+        };
+        let run = |width_m: f64, rng: &mut Lcg, cfg: &ParallaxConfig| {
+            let mut s = scene(false);
+            for k in 0..30 {
+                let z = 0.05 + 0.45 * f64::from(k) / 29.0;
+                let x = 0.5 + width_m * (rng.next() - 0.5);
+                s.features.push((Vector3::new(x, 0.5, z), descriptor(rng)));
+            }
+            let (a, projected) = view_of(&s, &cam, pose_a);
+            let (b, _) = view_of(&s, &cam, pose_b);
+            find_objects(&s.map, None, &cam, &a, &projected, &[&b], cfg).expect("valid config")
+        };
+        let cfg = ParallaxConfig::default();
+        // 1 cm of scatter across the line, as triangulation gives.
+        let line = run(0.01, &mut rng, &cfg);
+        assert!(
+            line.triangulated.iter().filter(|t| t.seed).count() >= 20,
+            "the line's features are seeds"
+        );
+        assert!(line.objects.is_empty(), "{:?}", line.objects);
+        let no_width_test = ParallaxConfig {
+            min_cluster_width_m: 0.0,
+            ..ParallaxConfig::default()
+        };
+        let mut rng = Lcg(5);
+        let line = run(0.01, &mut rng, &no_width_test);
+        assert_eq!(
+            line.objects.len(),
+            1,
+            "without the test the line is an object"
+        );
+        let panel = run(0.3, &mut rng, &cfg);
+        assert_eq!(panel.objects.len(), 1, "{:?}", panel.objects);
     }
 
     #[test]
