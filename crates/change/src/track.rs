@@ -10,6 +10,9 @@
 //! `1 - extent_quantile` quantiles along east and north), vertically the middle between the
 //! support height (median over frames) and the robust top of the seeds.
 //!
+//! The extent east and north is the robust range widened by `1 / (1 - 2 q)` (the share of a
+//! uniform spread that range holds); up, it runs from the support to the seeds' robust top.
+//!
 //! `sigma_m` is the standard error of that estimate from the scatter of the per-frame
 //! centres (each computed the same way from one frame's seeds), floored at `min_sigma_m`; a
 //! track seen once reports a quarter of the largest extent of its seeds (floored too): one
@@ -402,7 +405,11 @@ fn refresh(t: &mut TrackState, cfg: &TrackConfig) {
         return;
     };
     let q = cfg.extent_quantile;
-    let extent = |axis: usize| robust_range(&points, axis, q).map_or(0.0, |(a, b)| b - a);
+    // Seeds spread over the faces: the q..1-q range of a uniform spread is 1 - 2q of its
+    // width, so the horizontal extents are widened back by that factor.
+    let extent = |axis: usize| {
+        robust_range(&points, axis, q).map_or(0.0, |(a, b)| (b - a) / (1.0 - 2.0 * q))
+    };
     let mut supports: Vec<f64> = t.supports.clone();
     let bottom = quantile(&mut supports, 0.5);
     let top = robust_range(&points, 2, q).map(|(_, hi)| hi);

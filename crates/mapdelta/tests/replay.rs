@@ -275,8 +275,8 @@ const SITES: [Floors; 3] = [
     Floors {
         site: "depot_d",
         frames: [("change", 14), ("nochange", 8), ("lighting", 5)],
-        precision: 0.4,
-        recall: 0.19,
+        precision: 0.45,
+        recall: 0.21,
         false_regions_per_clean_frame: 0.34,
         tracked: &[(2, 0.15), (3, 0.2)],
     },
