@@ -16,6 +16,7 @@
 //! projection and match result; outputs are pixel boxes with scores (and, for the multi-view
 //! test, world positions in the map's ENU frame, metres). Nothing here reads files or images.
 
+mod check;
 mod error;
 pub mod parallax;
 pub mod regions;

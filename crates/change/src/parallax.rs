@@ -24,6 +24,7 @@ use mapdelta_map::{FreeSpace, Occupancy};
 use mapdelta_types::PixelBox;
 use nalgebra::{Matrix3, Vector2, Vector3};
 
+use crate::check;
 use crate::error::ChangeError;
 use mapdelta_detect::distance::{distance_sq, Descriptor};
 use mapdelta_detect::features::FrameFeatures;
@@ -189,34 +190,13 @@ impl ParallaxConfig {
                 "must be finite and > front_ratio_min >= 0",
             );
         }
-        if !(self.min_parallax_deg.is_finite() && self.min_parallax_deg >= 0.0) {
-            return bad(
-                "ParallaxConfig::min_parallax_deg",
-                self.min_parallax_deg.to_string(),
-                "must be finite and >= 0",
-            );
-        }
-        if !(self.min_baseline_m.is_finite() && self.min_baseline_m >= 0.0) {
-            return bad(
-                "ParallaxConfig::min_baseline_m",
-                self.min_baseline_m.to_string(),
-                "must be finite and >= 0",
-            );
-        }
-        if !(self.min_cluster_width_m.is_finite() && self.min_cluster_width_m >= 0.0) {
-            return bad(
-                "ParallaxConfig::min_cluster_width_m",
-                self.min_cluster_width_m.to_string(),
-                "must be finite and >= 0",
-            );
-        }
-        if !(self.free_behind_m.is_finite() && self.free_behind_m >= 0.0) {
-            return bad(
-                "ParallaxConfig::free_behind_m",
-                self.free_behind_m.to_string(),
-                "must be finite and >= 0",
-            );
-        }
+        check::non_negative("ParallaxConfig::min_parallax_deg", self.min_parallax_deg)?;
+        check::non_negative("ParallaxConfig::min_baseline_m", self.min_baseline_m)?;
+        check::non_negative(
+            "ParallaxConfig::min_cluster_width_m",
+            self.min_cluster_width_m,
+        )?;
+        check::non_negative("ParallaxConfig::free_behind_m", self.free_behind_m)?;
         if self.cluster_min_points == 0 {
             return bad(
                 "ParallaxConfig::cluster_min_points",
@@ -977,6 +957,15 @@ mod tests {
         }
     }
 
+    /// A random descriptor (distinct features do not match each other).
+    fn descriptor(rng: &mut Lcg) -> Descriptor {
+        let mut d = [0u8; 128];
+        for v in d.iter_mut() {
+            *v = (rng.next() * 60.0) as u8;
+        }
+        d
+    }
+
     struct Scene {
         map: Vec<[f32; 3]>,
         /// 3D points seen as features in both frames, each with its own descriptor.
@@ -992,13 +981,6 @@ mod tests {
             }
         }
         let mut features = Vec::new();
-        let descriptor = |rng: &mut Lcg| {
-            let mut d = [0u8; 128];
-            for v in d.iter_mut() {
-                *v = (rng.next() * 60.0) as u8;
-            }
-            d
-        };
         // Unmatched ground texture (on the mapped surface: must not count as new).
         for _ in 0..400 {
             let p = Vector3::new(rng.next() * 5.0 - 2.5, rng.next() * 5.0 - 2.5, 0.0);
@@ -1139,13 +1121,6 @@ mod tests {
                 s.map.push([0.1, t, z]);
             }
         }
-        let descriptor = |rng: &mut Lcg| {
-            let mut d = [0u8; 128];
-            for v in d.iter_mut() {
-                *v = (rng.next() * 60.0) as u8;
-            }
-            d
-        };
         for _ in 0..40 {
             let (u, v) = (rng.next() * 0.3 - 0.15, rng.next() * 0.3 - 0.15);
             let p = match (rng.next() * 3.0) as u32 {
@@ -1203,13 +1178,6 @@ mod tests {
         let pose_a = look_at(Vector3::new(0.5, -2.5, 2.5), target);
         let pose_b = look_at(Vector3::new(1.4, -2.3, 2.5), target);
         let mut rng = Lcg(5);
-        let descriptor = |rng: &mut Lcg| {
-            let mut d = [0u8; 128];
-            for v in d.iter_mut() {
-                *v = (rng.next() * 60.0) as u8;
-            }
-            d
-        };
         let run = |width_m: f64, rng: &mut Lcg, cfg: &ParallaxConfig| {
             let mut s = scene(false);
             for k in 0..30 {

@@ -26,6 +26,7 @@
 
 use mapdelta_dbscan::{Clustering, Dbscan, DbscanParams};
 
+use crate::check;
 use crate::error::ChangeError;
 use mapdelta_detect::bucket::bucket_sort_into;
 use mapdelta_detect::features::FrameFeatures;
@@ -129,13 +130,10 @@ impl RegionConfig {
                 "must be in [0, 1]",
             );
         }
-        if !(self.bbox_padding_px.is_finite() && self.bbox_padding_px >= 0.0) {
-            return bad(
-                "RegionConfig::bbox_padding_px",
-                self.bbox_padding_px.to_string(),
-                "must be finite and >= 0",
-            );
-        }
+        check::non_negative(
+            "RegionConfig::bbox_padding_px",
+            f64::from(self.bbox_padding_px),
+        )?;
         if !(0.0..0.5).contains(&self.inner_inset) {
             return bad(
                 "RegionConfig::inner_inset",

@@ -26,7 +26,7 @@
 //!
 //! Units: world (the map's ENU frame) metres throughout.
 
-use crate::ChangeError;
+use crate::{check, ChangeError};
 
 /// Parameters of the [`ChangeTracker`].
 #[derive(Debug, Clone, PartialEq)]
@@ -76,55 +76,19 @@ impl Default for TrackConfig {
 impl TrackConfig {
     /// Checks every field's range.
     pub fn validate(&self) -> Result<(), ChangeError> {
-        let bad = |field: &'static str, value: String, reason: &'static str| {
-            Err(ChangeError::InvalidConfig {
-                field,
-                value,
-                reason,
-            })
-        };
-        if !(self.gate_m.is_finite() && self.gate_m > 0.0) {
-            return bad(
-                "TrackConfig::gate_m",
-                self.gate_m.to_string(),
-                "must be finite and > 0",
-            );
-        }
-        if !(self.min_sigma_m.is_finite() && self.min_sigma_m >= 0.0) {
-            return bad(
-                "TrackConfig::min_sigma_m",
-                self.min_sigma_m.to_string(),
-                "must be finite and >= 0",
-            );
-        }
+        check::positive("TrackConfig::gate_m", self.gate_m)?;
+        check::non_negative("TrackConfig::min_sigma_m", self.min_sigma_m)?;
+        check::non_negative("TrackConfig::redetect_margin_m", self.redetect_margin_m)?;
         if !(0.0..0.5).contains(&self.extent_quantile) {
-            return bad(
+            return Err(check::invalid(
                 "TrackConfig::extent_quantile",
-                self.extent_quantile.to_string(),
+                self.extent_quantile,
                 "must be in [0, 0.5)",
-            );
+            ));
         }
-        if !(self.redetect_margin_m.is_finite() && self.redetect_margin_m >= 0.0) {
-            return bad(
-                "TrackConfig::redetect_margin_m",
-                self.redetect_margin_m.to_string(),
-                "must be finite and >= 0",
-            );
-        }
-        if self.redetect_min_seeds == 0 {
-            return bad(
-                "TrackConfig::redetect_min_seeds",
-                "0".into(),
-                "must be >= 1",
-            );
-        }
-        if self.max_points == 0 {
-            return bad("TrackConfig::max_points", "0".into(), "must be >= 1");
-        }
-        if self.max_tracks == 0 {
-            return bad("TrackConfig::max_tracks", "0".into(), "must be >= 1");
-        }
-        Ok(())
+        check::at_least_one("TrackConfig::redetect_min_seeds", self.redetect_min_seeds)?;
+        check::at_least_one("TrackConfig::max_points", self.max_points)?;
+        check::at_least_one("TrackConfig::max_tracks", self.max_tracks)
     }
 }
 
