@@ -1044,25 +1044,30 @@ mod tests {
         (view, projected)
     }
 
-    fn run(with_object: bool) -> (ParallaxResult, CamFromWorld) {
+    /// `s` seen from two cameras 0.9 m apart at height `height_m`, both looking at `target`;
+    /// the multi-view test of the first against the second.
+    fn two_views(
+        s: &Scene,
+        target: Vector3<f64>,
+        height_m: f64,
+        cfg: &ParallaxConfig,
+    ) -> (ParallaxResult, CamFromWorld) {
         let cam = camera();
-        let s = scene(with_object);
-        let target = Vector3::new(0.5, 0.5, 0.0);
-        let pose_a = look_at(Vector3::new(0.5, -2.5, 2.5), target);
-        let pose_b = look_at(Vector3::new(1.4, -2.3, 2.5), target);
-        let (a, projected) = view_of(&s, &cam, pose_a);
-        let (b, _) = view_of(&s, &cam, pose_b);
-        let r = find_objects(
-            &s.map,
-            None,
-            &cam,
-            &a,
-            &projected,
-            &[&b],
+        let pose_a = look_at(Vector3::new(0.5, -2.5, height_m), target);
+        let pose_b = look_at(Vector3::new(1.4, -2.3, height_m), target);
+        let (a, projected) = view_of(s, &cam, pose_a);
+        let (b, _) = view_of(s, &cam, pose_b);
+        let r = find_objects(&s.map, None, &cam, &a, &projected, &[&b], cfg).expect("valid config");
+        (r, pose_a)
+    }
+
+    fn run(with_object: bool) -> (ParallaxResult, CamFromWorld) {
+        two_views(
+            &scene(with_object),
+            Vector3::new(0.5, 0.5, 0.0),
+            2.5,
             &ParallaxConfig::default(),
         )
-        .expect("valid config");
-        (r, pose_a)
     }
 
     #[test]
@@ -1131,21 +1136,12 @@ mod tests {
             s.features.push((p, descriptor(&mut rng)));
         }
         let cam = camera();
-        let target = Vector3::new(0.5, 0.5, 0.3);
-        let pose_a = look_at(Vector3::new(0.5, -2.5, 2.8), target);
-        let pose_b = look_at(Vector3::new(1.4, -2.3, 2.8), target);
-        let (a, projected) = view_of(&s, &cam, pose_a);
-        let (b, _) = view_of(&s, &cam, pose_b);
-        let r = find_objects(
-            &s.map,
-            None,
-            &cam,
-            &a,
-            &projected,
-            &[&b],
+        let (r, pose_a) = two_views(
+            &s,
+            Vector3::new(0.5, 0.5, 0.3),
+            2.8,
             &ParallaxConfig::default(),
-        )
-        .expect("valid config");
+        );
         assert_eq!(r.objects.len(), 1, "{:?}", r.objects);
         let o = &r.objects[0];
         assert!((o.support_height_m - 0.4).abs() < 0.03, "{o:?}");
@@ -1173,10 +1169,6 @@ mod tests {
     /// not an object; the same features spread over a surface are one.
     #[test]
     fn seeds_along_a_line_are_not_an_object() {
-        let cam = camera();
-        let target = Vector3::new(0.5, 0.5, 0.0);
-        let pose_a = look_at(Vector3::new(0.5, -2.5, 2.5), target);
-        let pose_b = look_at(Vector3::new(1.4, -2.3, 2.5), target);
         let mut rng = Lcg(5);
         let run = |width_m: f64, rng: &mut Lcg, cfg: &ParallaxConfig| {
             let mut s = scene(false);
@@ -1185,9 +1177,7 @@ mod tests {
                 let x = 0.5 + width_m * (rng.next() - 0.5);
                 s.features.push((Vector3::new(x, 0.5, z), descriptor(rng)));
             }
-            let (a, projected) = view_of(&s, &cam, pose_a);
-            let (b, _) = view_of(&s, &cam, pose_b);
-            find_objects(&s.map, None, &cam, &a, &projected, &[&b], cfg).expect("valid config")
+            two_views(&s, Vector3::new(0.5, 0.5, 0.0), 2.5, cfg).0
         };
         let cfg = ParallaxConfig::default();
         // 1 cm of scatter across the line, as triangulation gives.
