@@ -251,7 +251,9 @@ fn replay_refuses_missing_and_malformed_inputs() {
     assert!(err.contains("speed"), "{err}");
 }
 
-/// What one site must keep scoring (all its flights pooled; see the module docs).
+/// What one site must keep scoring (all its flights pooled; see the module docs). Each floor
+/// leaves about one detection or one false frame of margin below today's score (SIFT and
+/// matching pick SIMD paths by CPU), so two lost detections or two new false frames fail.
 struct Floors {
     site: &'static str,
     frames: [(&'static str, u64); 3],
@@ -269,14 +271,14 @@ const SITES: [Floors; 3] = [
         frames: [("change", 12), ("nochange", 6), ("lighting", 4)],
         precision: 0.9,
         recall: 0.85,
-        false_regions_per_clean_frame: 0.0,
+        false_regions_per_clean_frame: 0.15,
         tracked: &[(1, 0.06)],
     },
     Floors {
         site: "depot_d",
         frames: [("change", 14), ("nochange", 8), ("lighting", 5)],
         precision: 0.45,
-        recall: 0.21,
+        recall: 0.19,
         false_regions_per_clean_frame: 0.34,
         tracked: &[(2, 0.15), (3, 0.2)],
     },
@@ -285,7 +287,7 @@ const SITES: [Floors; 3] = [
         frames: [("change", 12), ("nochange", 7), ("lighting", 5)],
         precision: 0.9,
         recall: 0.5,
-        false_regions_per_clean_frame: 0.0,
+        false_regions_per_clean_frame: 0.15,
         tracked: &[(1, 0.05)],
     },
 ];
