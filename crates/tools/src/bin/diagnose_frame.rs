@@ -4,8 +4,6 @@
 //! `cargo run --release -p mapdelta-tools --bin diagnose_frame -- FLIGHT SEQ [CONFIG] [MAP]`
 //! (MAP as left by the `eval_fixture` tool).
 
-use std::path::{Path, PathBuf};
-
 use mapdelta_change::regions::candidate_regions;
 use mapdelta_map::Map;
 use mapdelta_mav::tlog::TlogReaderConfig;
@@ -15,19 +13,11 @@ use mapdelta_pipeline::stages::{decode_frame, extract_features};
 use mapdelta_pipeline::{FlightDir, PipelineConfig};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let fx = root.join("../shared/fixtures/chimney");
+    let fx = mapdelta_tools::chimney_fixture();
     let mut args = std::env::args().skip(1);
     let flight = args.next().unwrap_or_else(|| "change".into());
     let seq: u32 = args.next().unwrap_or_else(|| "0".into()).parse()?;
-    let cfg_path = args
-        .next()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join("config/mapdelta.toml"));
-    let map_path = args
-        .next()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| std::env::temp_dir().join("mapdelta-pipeline-chimney.mdm"));
+    let (cfg_path, map_path) = mapdelta_tools::config_and_map(&mut args);
     let cfg = PipelineConfig::from_file(&cfg_path)?;
     let rig = RigConfig::from_file(&fx.join("rig.toml"))?;
     let map = Map::open(&map_path)?;

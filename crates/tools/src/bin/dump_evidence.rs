@@ -6,7 +6,7 @@
 //! `cargo run --release -p mapdelta-tools --bin dump_evidence -- OUT_DIR [CONFIG] [MAP]`
 //! (MAP as left by the `eval_fixture` tool).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use mapdelta_map::Map;
 use mapdelta_mav::tlog::TlogReaderConfig;
@@ -17,21 +17,13 @@ use mapdelta_pipeline::{FlightDir, PipelineConfig};
 use serde_json::json;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let fx = root.join("../shared/fixtures/chimney");
+    let fx = mapdelta_tools::chimney_fixture();
     let mut args = std::env::args().skip(1);
     let out = PathBuf::from(
         args.next()
             .ok_or("usage: dump_evidence OUT_DIR [CONFIG] [MAP]")?,
     );
-    let cfg_path = args
-        .next()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join("config/mapdelta.toml"));
-    let map_path = args
-        .next()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| std::env::temp_dir().join("mapdelta-pipeline-chimney.mdm"));
+    let (cfg_path, map_path) = mapdelta_tools::config_and_map(&mut args);
     std::fs::create_dir_all(&out)?;
     let cfg = PipelineConfig::from_file(&cfg_path)?;
     let rig = RigConfig::from_file(&fx.join("rig.toml"))?;

@@ -4,7 +4,7 @@
 //! `cargo run --release -p mapdelta-tools --bin eval_fixture -- [CONFIG] [MAP]`
 //! (MAP is built from the fixture's COLMAP model when it does not exist yet).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::Arc;
 
 use mapdelta_map::Map;
@@ -15,17 +15,9 @@ use mapdelta_pipeline::sink::MemorySink;
 use mapdelta_pipeline::{Detector, FlightDir, PipelineConfig};
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
-    let fx = root.join("../shared/fixtures/chimney");
+    let fx = mapdelta_tools::chimney_fixture();
     let mut args = std::env::args().skip(1);
-    let cfg_path = args
-        .next()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| root.join("config/mapdelta.toml"));
-    let map_path = args
-        .next()
-        .map(PathBuf::from)
-        .unwrap_or_else(|| std::env::temp_dir().join("mapdelta-pipeline-chimney.mdm"));
+    let (cfg_path, map_path) = mapdelta_tools::config_and_map(&mut args);
     if !map_path.is_file() {
         let origin = mapdelta_geom::geodesy::Geodetic {
             lat_deg: 30.2862,
