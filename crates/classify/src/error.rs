@@ -142,13 +142,24 @@ pub enum ClassifyError {
         /// What is wrong.
         message: String,
     },
-    /// An image file cannot be decoded.
-    #[error("image file {path}: {message}")]
-    ImageDecode {
-        /// The image file.
-        path: PathBuf,
-        /// The decoder's message.
-        message: String,
+    /// An image file cannot be read or is not an acceptable image (truncated, over the pixel
+    /// budget, not JPEG or PNG); the error names the file.
+    #[error(transparent)]
+    Image(#[from] mapdelta_imageio::ReadImageError),
+    /// An image so elongated that resizing its shorter side to the model's would exceed the
+    /// resize budget ([`crate::preprocess::MAX_RESIZED_PIXELS`]).
+    #[error("a {width_px}x{height_px} px image would resize to {resized_width_px}x{resized_height_px} px, more than {max_pixels} pixels: too elongated to classify")]
+    TooElongated {
+        /// Width, pixels.
+        width_px: u32,
+        /// Height, pixels.
+        height_px: u32,
+        /// Width after the resize, pixels.
+        resized_width_px: u64,
+        /// Height after the resize, pixels.
+        resized_height_px: u64,
+        /// The budget.
+        max_pixels: u64,
     },
     /// A region to crop is empty, not finite, or outside the image.
     #[error("region [{x_min_px}, {y_min_px}, {x_max_px}, {y_max_px}] px is empty, not finite or outside the {width_px}x{height_px} image")]

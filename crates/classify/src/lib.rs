@@ -32,16 +32,9 @@ pub use preprocess::{
     context_window, resample_bilinear, resize_shorter_then_centre_crop, PixelBox,
 };
 
-/// Decodes an image file (PNG or JPEG) to 8-bit RGB.
+/// Decodes an image file (PNG or JPEG) to 8-bit RGB: a regular file and a whole image within
+/// [`mapdelta_imageio::ImageLimits::DEFAULT`].
 pub fn load_rgb_image(path: &std::path::Path) -> Result<image::RgbImage, ClassifyError> {
-    let bytes = std::fs::read(path).map_err(|source| ClassifyError::Io {
-        what: "image",
-        path: path.to_path_buf(),
-        source,
-    })?;
-    let img = image::load_from_memory(&bytes).map_err(|e| ClassifyError::ImageDecode {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
+    let img = mapdelta_imageio::read_image(path, &mapdelta_imageio::ImageLimits::DEFAULT)?;
     Ok(img.to_rgb8())
 }

@@ -194,6 +194,10 @@ pub fn resample_bilinear(
     })
 }
 
+/// Largest image the whole-image resize may produce, pixels (4 Mpx: 256 px on the shorter side
+/// leaves an aspect ratio up to 64:1, far beyond the 10:1 that image decoding accepts).
+pub const MAX_RESIZED_PIXELS: u64 = 1 << 22;
+
 /// Python's `round()` (ties to even), as torchvision's centre crop uses it.
 fn round_half_even(v: f64) -> f64 {
     v.round_ties_even()
@@ -216,7 +220,23 @@ pub fn resize_shorter_then_centre_crop(
         });
     }
     let (short, long) = (w.min(h), w.max(h));
-    let new_long = ((u64::from(shorter_side_px) * u64::from(long)) / u64::from(short)) as u32;
+    let new_long = (u64::from(shorter_side_px) * u64::from(long)) / u64::from(short);
+    // Checked before allocating: a 1 x 20000 px image would otherwise resize to 256 x 5.1M px.
+    if new_long.saturating_mul(u64::from(shorter_side_px)) > MAX_RESIZED_PIXELS {
+        let (resized_width_px, resized_height_px) = if w <= h {
+            (u64::from(shorter_side_px), new_long)
+        } else {
+            (new_long, u64::from(shorter_side_px))
+        };
+        return Err(ClassifyError::TooElongated {
+            width_px: w,
+            height_px: h,
+            resized_width_px,
+            resized_height_px,
+            max_pixels: MAX_RESIZED_PIXELS,
+        });
+    }
+    let new_long = new_long as u32;
     let (new_w, new_h) = if w <= h {
         (shorter_side_px, new_long)
     } else {
@@ -278,6 +298,17 @@ mod tests {
                 ((x + y) % 256) as u8,
             ])
         })
+    }
+
+    #[test]
+    fn an_elongated_image_is_refused_before_the_resize_allocates() {
+        // 1 x 20000 px would resize to 256 x 5_120_000 px (3.9 GB) without the budget.
+        let img = RgbImage::from_pixel(1, 20_000, image::Rgb([9, 9, 9]));
+        let e = resize_shorter_then_centre_crop(&img, 256, 224, 224).expect_err("too thin");
+        assert!(matches!(e, ClassifyError::TooElongated { .. }), "{e}");
+        assert!(e.to_string().contains("256x5120000"), "{e}");
+        let ok = RgbImage::from_pixel(10, 600, image::Rgb([9, 9, 9]));
+        resize_shorter_then_centre_crop(&ok, 256, 224, 224).expect("60:1 fits the budget");
     }
 
     #[test]

@@ -92,13 +92,24 @@ where
     parse(&read(path)?, path, check)
 }
 
+/// Largest config file read, bytes.
+pub const MAX_CONFIG_BYTES: u64 = 4 << 20;
+
 /// Reads a config file's text (for a loader that needs more than [`load`] gives, e.g. the
 /// file's folder); the error names the file.
 pub fn read(path: &Path) -> Result<String, ConfigFileError> {
-    std::fs::read_to_string(path).map_err(|e| ConfigFileError {
+    let bytes =
+        mapdelta_files::read_regular(path, MAX_CONFIG_BYTES, "a config file").map_err(|e| {
+            ConfigFileError {
+                path: path.to_path_buf(),
+                key: String::new(),
+                reason: e.reason(),
+            }
+        })?;
+    String::from_utf8(bytes).map_err(|e| ConfigFileError {
         path: path.to_path_buf(),
         key: String::new(),
-        reason: format!("cannot read: {e}"),
+        reason: format!("not UTF-8 text (byte {})", e.utf8_error().valid_up_to()),
     })
 }
 
@@ -309,7 +320,7 @@ mod tests {
         assert!(e.key.is_empty());
         assert!(
             e.to_string()
-                .starts_with("/nonexistent/x.toml: cannot read: "),
+                .starts_with("/nonexistent/x.toml: cannot open: "),
             "{e}"
         );
     }

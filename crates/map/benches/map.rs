@@ -5,7 +5,8 @@
 //! * `open/*`: `Map::open` (mmap + O(1) validation) of synthetic maps of 50k, 1M and 10M points
 //!   (generated once into `$MAPDELTA_BENCH_DIR`, default `/tmp/mapdelta-bench`; sizes from
 //!   `$MAPDELTA_BENCH_SIZES`, default `50000,1000000,10000000`), next to `verify_checksums`
-//!   (reads every byte) as the O(size) peer.
+//!   (reads every byte) as the O(size) peer, and `verify` (checksums, index, visibility, free
+//!   space: what `replay` runs before its first frame).
 //! * `query/*`: one frustum query (ranges only) on the same maps.
 //!
 //! Run: `CARGO_TARGET_DIR=... cargo bench -p mapdelta-map --bench map`.
@@ -130,6 +131,10 @@ fn open_and_query(c: &mut Criterion) {
         g.sample_size(10);
         g.bench_with_input(BenchmarkId::new("verify_checksums", n), &map, |b, m| {
             b.iter(|| m.verify_checksums().unwrap())
+        });
+        // What `replay` (and the service) runs before the first frame.
+        g.bench_with_input(BenchmarkId::new("verify_whole", n), &map, |b, m| {
+            b.iter(|| m.verify().unwrap())
         });
     }
     g.finish();

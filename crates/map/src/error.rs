@@ -5,6 +5,13 @@ use std::path::PathBuf;
 /// Everything that can go wrong opening, validating, querying or writing a map.
 #[derive(Debug, thiserror::Error)]
 pub enum MapError {
+    /// The map holds no point: every frame would look unchanged.
+    #[error("the map holds no point: it cannot tell what changed")]
+    Empty,
+    /// The path is not a readable regular file (a FIFO or device is refused, never waited
+    /// on); the error names the file.
+    #[error(transparent)]
+    File(#[from] mapdelta_files::FileError),
     /// The file could not be opened, read, mapped or written.
     #[error("{path}: {action}")]
     Io {

@@ -309,6 +309,51 @@ pub struct PointVisibility {
     pub reserved: u16,
 }
 
+impl PointVisibility {
+    /// `Ok(())` when every value is usable: finite, the mean view direction a unit vector
+    /// (within 1 %), the cone cosine in [-1, 1], and 0 <= min distance <= max distance.
+    pub fn check(&self) -> Result<(), String> {
+        let floats = [
+            self.mean_view_dir_enu[0],
+            self.mean_view_dir_enu[1],
+            self.mean_view_dir_enu[2],
+            self.cos_max_view_angle,
+            self.min_distance_m,
+            self.max_distance_m,
+            self.reproj_error_px,
+        ];
+        if !floats.iter().all(|f| f.is_finite()) {
+            return Err(format!("visibility {self:?} holds a non-finite value"));
+        }
+        let d = self.mean_view_dir_enu;
+        let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt();
+        if !(0.99..=1.01).contains(&norm) {
+            return Err(format!(
+                "mean view direction {d:?} has length {norm}, not 1"
+            ));
+        }
+        if !(-1.0..=1.0).contains(&self.cos_max_view_angle) {
+            return Err(format!(
+                "view cone cosine {} is outside [-1, 1]",
+                self.cos_max_view_angle
+            ));
+        }
+        if !(self.min_distance_m >= 0.0 && self.min_distance_m <= self.max_distance_m) {
+            return Err(format!(
+                "distance range {}..{} m is not 0 <= min <= max",
+                self.min_distance_m, self.max_distance_m
+            ));
+        }
+        if self.reproj_error_px < 0.0 {
+            return Err(format!(
+                "reprojection error {} px is negative",
+                self.reproj_error_px
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// One non-empty voxel of the spatial index: its Morton code and its points
 /// `first_point .. first_point + point_count`. Entries are sorted by `morton` and their point
 /// ranges are contiguous and cover `0 .. point_count` in order.

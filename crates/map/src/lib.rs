@@ -35,5 +35,5 @@ pub use reader::{AlignedBytes, Map, SectionInfo};
 pub use writer::{
     encode_map, encode_map_to_bytes, encode_map_to_bytes_with_free_space,
     encode_map_with_free_space, write_map_file, write_map_file_with_free_space, MapInput,
-    WriteOptions, WriteSummary, DEFAULT_POINTS_PER_VOXEL,
+    WriteOptions, WriteSummary, DEFAULT_POINTS_PER_VOXEL, MAX_ORIGIN_HEIGHT_M, MIN_ORIGIN_HEIGHT_M,
 };

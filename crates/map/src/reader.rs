@@ -55,7 +55,7 @@ impl AlignedBytes {
                 source,
             }
         };
-        let mut file = std::fs::File::open(path).map_err(io("open"))?;
+        let mut file = mapdelta_files::open_regular(path)?;
         let len = file.metadata().map_err(io("stat"))?.len();
         let len = usize::try_from(len)
             .map_err(|_| io("read")(std::io::Error::other("file larger than the address space")))?;
@@ -127,11 +127,8 @@ impl Map<Mmap> {
     // The one unsafe operation of the crate: creating the mapping.
     #[allow(unsafe_code)]
     pub fn open(path: &Path) -> Result<Self, MapError> {
-        let file = std::fs::File::open(path).map_err(|source| MapError::Io {
-            path: path.to_path_buf(),
-            action: "open",
-            source,
-        })?;
+        // A regular file only: a FIFO would block the open, a device cannot be validated.
+        let file = mapdelta_files::open_regular(path)?;
         // SAFETY: `Mmap::map` is unsafe because another process could modify or truncate the
         // file while it is mapped, which would change bytes behind a `&[u8]` (or raise SIGBUS).
         // The map contract (docs/formats.md) forbids that: map files are deployed read-only and
@@ -695,10 +692,29 @@ impl<D: AsRef<[u8]>> Map<D> {
         }
     }
 
-    /// [`Map::verify_checksums`], [`Map::verify_index`], then [`Map::verify_free_space`].
+    /// Checks every point's visibility record ([`PointVisibility::check`]: finite, a unit
+    /// view direction, a cone cosine in [-1, 1], ordered distances). O(points).
+    pub fn verify_visibility(&self) -> Result<(), MapError> {
+        for (index, v) in self.visibility().iter().enumerate() {
+            v.check().map_err(|message| MapError::InvalidPoint {
+                index,
+                point_id: self.point_ids().get(index).copied().unwrap_or(0),
+                message,
+            })?;
+        }
+        Ok(())
+    }
+
+    /// Everything a map must pass before it is used: at least one point, then
+    /// [`Map::verify_checksums`], [`Map::verify_index`], [`Map::verify_visibility`] and
+    /// [`Map::verify_free_space`].
     pub fn verify(&self) -> Result<(), MapError> {
+        if self.is_empty() {
+            return Err(MapError::Empty);
+        }
         self.verify_checksums()?;
         self.verify_index()?;
+        self.verify_visibility()?;
         self.verify_free_space()
     }
 

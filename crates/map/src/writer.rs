@@ -94,6 +94,12 @@ struct Prepared {
     free_seconds: f64,
 }
 
+/// Lowest origin height accepted, metres above the WGS84 ellipsoid (the Dead Sea shore is at
+/// about -400 m).
+pub const MIN_ORIGIN_HEIGHT_M: f64 = -1_000.0;
+/// Highest origin height accepted, metres above the WGS84 ellipsoid.
+pub const MAX_ORIGIN_HEIGHT_M: f64 = 10_000.0;
+
 fn invalid_input(message: impl Into<String>) -> MapError {
     MapError::InvalidInput {
         message: message.into(),
@@ -111,6 +117,11 @@ fn check_input(input: &MapInput) -> Result<(), MapError> {
             input.point_ids.len()
         )));
     }
+    if n == 0 {
+        return Err(invalid_input(
+            "the model has no 3D points: an empty map would report every frame as unchanged",
+        ));
+    }
     if n as u64 > MAX_POINTS {
         return Err(invalid_input(format!(
             "{n} points exceed the limit {MAX_POINTS}"
@@ -121,8 +132,7 @@ fn check_input(input: &MapInput) -> Result<(), MapError> {
         && (-90.0..=90.0).contains(&o.lat_deg)
         && o.lon_deg.is_finite()
         && (-180.0..=180.0).contains(&o.lon_deg)
-        && o.h_ellipsoid_m.is_finite()
-        && o.h_ellipsoid_m.abs() < 1.0e7;
+        && (MIN_ORIGIN_HEIGHT_M..=MAX_ORIGIN_HEIGHT_M).contains(&o.h_ellipsoid_m);
     if !origin_ok {
         return Err(invalid_input(format!(
             "origin {o:?} is not a valid WGS84 position"
@@ -150,18 +160,7 @@ fn check_input(input: &MapInput) -> Result<(), MapError> {
                 "position {p:?} is not finite or further than {MAX_ABS_COORD_M} m from the origin"
             )));
         }
-        let floats = [
-            v.mean_view_dir_enu[0],
-            v.mean_view_dir_enu[1],
-            v.mean_view_dir_enu[2],
-            v.cos_max_view_angle,
-            v.min_distance_m,
-            v.max_distance_m,
-            v.reproj_error_px,
-        ];
-        if !floats.iter().all(|f| f.is_finite()) {
-            return Err(bad(format!("visibility {v:?} holds a non-finite value")));
-        }
+        v.check().map_err(bad)?;
     }
     Ok(())
 }
@@ -576,6 +575,8 @@ fn write_file(
     opts: &WriteOptions,
     path: &Path,
 ) -> Result<WriteSummary, MapError> {
+    // Never rename over a device node, a directory or a FIFO (`--out /dev/full`).
+    mapdelta_files::check_replaceable(path)?;
     let io = |action: &'static str, p: &Path| {
         let p = p.to_path_buf();
         move |source| MapError::Io {

@@ -85,26 +85,6 @@ fn round_trip_keeps_every_point() {
 }
 
 #[test]
-fn empty_map_round_trips() {
-    let mut input = synthetic_map_input(0, 1);
-    input.cameras.clear();
-    let (bytes, _) = encode_map_to_bytes(&input, &WriteOptions::default()).unwrap();
-    let map = Map::from_bytes(bytes).unwrap();
-    map.verify().unwrap();
-    assert!(map.is_empty());
-    let f = Frustum::from_tan_bounds(
-        &UnitQuaternion::identity(),
-        &Vector3::zeros(),
-        [-1.0, 1.0],
-        [-1.0, 1.0],
-        0.1,
-        100.0,
-    )
-    .unwrap();
-    assert_eq!(map.query_frustum(&f).count(), 0);
-}
-
-#[test]
 fn open_reads_a_file_and_names_missing_ones() {
     let (input, _) = small_map(300, 3);
     let dir = tempfile::tempdir().unwrap();
@@ -117,7 +97,7 @@ fn open_reads_a_file_and_names_missing_ones() {
     assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
     let missing = dir.path().join("nope.mdm");
     match Map::open(&missing) {
-        Err(MapError::Io { path, action, .. }) => {
+        Err(MapError::File(mapdelta_files::FileError::Io { path, action, .. })) => {
             assert_eq!(path, missing);
             assert_eq!(action, "open");
         }
@@ -779,4 +759,36 @@ fn writer_rejects_bad_input() {
         encode_map_to_bytes(&input, &WriteOptions::default()),
         Err(MapError::InvalidCamera { .. })
     ));
+}
+
+#[test]
+fn verify_refuses_bad_visibility_values_and_an_empty_map() {
+    let (_, mut bytes) = small_map(300, 11);
+    let vis = {
+        let map = Map::from_bytes(bytes.as_ref()).unwrap();
+        map.verify_visibility().unwrap();
+        let s = map
+            .sections()
+            .into_iter()
+            .find(|s| s.name == "visibility")
+            .unwrap();
+        s.entry.offset as usize
+    };
+    // Point 0's first view-direction component becomes NaN (the checksum is not fixed: the
+    // visibility check stands on its own).
+    bytes.as_mut_bytes()[vis..vis + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    let map = Map::from_bytes(bytes.as_ref()).unwrap();
+    let e = map.verify_visibility().unwrap_err();
+    assert!(matches!(e, MapError::InvalidPoint { index: 0, .. }), "{e}");
+    assert!(e.to_string().contains("non-finite"), "{e}");
+    assert!(map.verify().is_err());
+
+    // The writer refuses an empty model: there is no empty map to open.
+    let mut input = synthetic_map_input(10, 3);
+    input.positions_enu_m.clear();
+    input.descriptors.clear();
+    input.visibility.clear();
+    input.point_ids.clear();
+    let e = encode_map_to_bytes(&input, &WriteOptions::default()).unwrap_err();
+    assert!(e.to_string().contains("no 3D points"), "{e}");
 }

@@ -64,25 +64,50 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "classifier loaded"
     );
 
+    // A bad image is reported and skipped; the good ones are still classified.
     let mut prepared = Vec::with_capacity(args.images.len());
+    let mut good = Vec::with_capacity(args.images.len());
+    let mut failed = 0usize;
     for path in &args.images {
-        let image = mapdelta_classify::load_rgb_image(path)?;
-        prepared.push(
-            classifier
-                .prepare_image(&image)
-                .with_context(|| format!("preparing {}", path.display()))?,
-        );
+        let ready = mapdelta_classify::load_rgb_image(path)
+            .map_err(anyhow::Error::from)
+            .and_then(|image| {
+                classifier
+                    .prepare_image(&image)
+                    .with_context(|| format!("preparing {}", path.display()))
+            });
+        match ready {
+            Ok(p) => {
+                prepared.push(p);
+                good.push(path);
+            }
+            Err(e) => {
+                failed += 1;
+                eprintln!("error: {}", crate::error_chain(&e));
+            }
+        }
     }
-    let results = classifier.classify(&prepared)?;
+    let results = if prepared.is_empty() {
+        Vec::new()
+    } else {
+        classifier.classify(&prepared)?
+    };
     let stdout = std::io::stdout();
     let mut out = stdout.lock();
-    for (path, result) in args.images.iter().zip(&results) {
+    for (path, result) in good.into_iter().zip(&results) {
         let line = Line {
             image: path,
             top: classifier.top_k(result, args.top),
         };
         serde_json::to_writer(&mut out, &line)?;
         std::io::Write::write_all(&mut out, b"\n")?;
+    }
+    std::io::Write::flush(&mut out)?;
+    if failed > 0 {
+        anyhow::bail!(
+            "{failed} of {} images could not be classified",
+            args.images.len()
+        );
     }
     Ok(())
 }

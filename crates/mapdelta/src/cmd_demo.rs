@@ -67,7 +67,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let map_file = args.out.join("chimney-small.mdm");
     let os = |s: &str| OsString::from(s);
 
-    println!("== map build");
+    outln!("== map build");
     crate::cmd_map::run(sub(&[
         os("map"),
         os("build"),
@@ -83,19 +83,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         os("--out"),
         map_file.clone().into_os_string(),
     ])?)?;
-    println!("== map verify");
+    outln!("== map verify");
     crate::cmd_map::run(sub(&[
         os("map"),
         os("verify"),
         map_file.clone().into_os_string(),
     ])?)?;
-    println!("== map inspect");
+    outln!("== map inspect");
     crate::cmd_map::run(sub(&[
         os("map"),
         os("inspect"),
         map_file.clone().into_os_string(),
     ])?)?;
-    println!("== sim --trial 2");
+    outln!("== sim --trial 2");
     crate::cmd_sim::run(sub(&[
         os("sim"),
         os("--trial"),
@@ -110,6 +110,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.out.join("sim").into_os_string(),
         os("--annotate"),
     ])?)?;
-    println!("demo output in {}", args.out.display());
+    outln!("demo output in {}", args.out.display());
     Ok(())
 }

@@ -126,10 +126,15 @@ fn extract(a: ExtractArgs) -> anyhow::Result<()> {
             Ok((features.len(), path))
         })();
         match result {
-            Ok((n, path)) => println!("{}: {n} features -> {}", image.display(), path.display()),
+            Ok((n, path)) => outln!("{}: {n} features -> {}", image.display(), path.display()),
             Err(e) => {
                 failed += 1;
-                eprintln!("error: {}: {e:#}", image.display());
+                let msg = crate::error_chain(&e);
+                if msg.contains(&image.display().to_string()) {
+                    eprintln!("error: {msg}");
+                } else {
+                    eprintln!("error: {}: {msg}", image.display());
+                }
             }
         }
     }

@@ -104,6 +104,13 @@ fn parse_origin(s: &str) -> Result<Geodetic, String> {
     if !(-90.0..=90.0).contains(&g.lat_deg) || !(-180.0..=180.0).contains(&g.lon_deg) {
         return Err(format!("{s:?} is not a latitude/longitude in degrees"));
     }
+    use mapdelta_map::{MAX_ORIGIN_HEIGHT_M, MIN_ORIGIN_HEIGHT_M};
+    if !(MIN_ORIGIN_HEIGHT_M..=MAX_ORIGIN_HEIGHT_M).contains(&g.h_ellipsoid_m) {
+        return Err(format!(
+            "height {} m is outside {MIN_ORIGIN_HEIGHT_M}..{MAX_ORIGIN_HEIGHT_M} m (WGS84 ellipsoidal)",
+            g.h_ellipsoid_m
+        ));
+    }
     Ok(g)
 }
 
@@ -210,17 +217,13 @@ fn open(file: &Path) -> anyhow::Result<Map> {
 
 fn verify(file: &Path) -> anyhow::Result<()> {
     let map = open(file)?;
-    map.verify_checksums()
-        .with_context(|| format!("verifying {}", file.display()))?;
-    map.verify_index()
-        .with_context(|| format!("verifying {}", file.display()))?;
-    map.verify_free_space()
+    map.verify()
         .with_context(|| format!("verifying {}", file.display()))?;
     let free_space = match map.free_space() {
         Some(fs) => format!("free space of {} voxels", fs.stats().voxel_count),
         None => "no free space".to_string(),
     };
-    println!(
+    outln!(
         "{}: OK ({} sections, {} points, {free_space}, {} bytes)",
         file.display(),
         map.sections().len(),
@@ -234,48 +237,70 @@ fn inspect(file: &Path, json: bool) -> anyhow::Result<()> {
     let map = open(file)?;
     let s = MapSummary::of(&map);
     if json {
-        println!("{}", serde_json::to_string_pretty(&s)?);
+        outln!("{}", serde_json::to_string_pretty(&s)?);
         return Ok(());
     }
-    println!("file            {}", file.display());
-    println!("format version  {}", s.format_version);
-    println!("created by      {}", s.created_by);
-    println!("file size       {} bytes", s.file_size_bytes);
-    println!("points          {}", s.point_count);
-    println!(
+    outln!("file            {}", file.display());
+    outln!("format version  {}", s.format_version);
+    outln!("created by      {}", s.created_by);
+    outln!("file size       {} bytes", s.file_size_bytes);
+    outln!("points          {}", s.point_count);
+    outln!(
         "voxels          {} of {:.3} m (grid {} x {} x {})",
-        s.voxel_count, s.voxel_size_m, s.grid_dims[0], s.grid_dims[1], s.grid_dims[2]
+        s.voxel_count,
+        s.voxel_size_m,
+        s.grid_dims[0],
+        s.grid_dims[1],
+        s.grid_dims[2]
     );
-    println!(
+    outln!(
         "origin          lat {:.9} deg, lon {:.9} deg, h {:.3} m (WGS84 ellipsoidal)",
-        s.origin[0], s.origin[1], s.origin[2]
+        s.origin[0],
+        s.origin[1],
+        s.origin[2]
     );
     let (lo, hi) = (s.bounds_min_enu_m, s.bounds_max_enu_m);
-    println!(
+    outln!(
         "bounds ENU      E {:.3}..{:.3} m, N {:.3}..{:.3} m, U {:.3}..{:.3} m",
-        lo[0], hi[0], lo[1], hi[1], lo[2], hi[2]
+        lo[0],
+        hi[0],
+        lo[1],
+        hi[1],
+        lo[2],
+        hi[2]
     );
     let g = &s.bounds_geodetic;
-    println!(
+    outln!(
         "bounds WGS84    lat {:.9}..{:.9} deg, lon {:.9}..{:.9} deg, h {:.3}..{:.3} m",
-        g.lat_min_deg, g.lat_max_deg, g.lon_min_deg, g.lon_max_deg, g.h_min_m, g.h_max_m
+        g.lat_min_deg,
+        g.lat_max_deg,
+        g.lon_min_deg,
+        g.lon_max_deg,
+        g.h_min_m,
+        g.h_max_m
     );
     for c in &s.cameras {
-        println!(
+        outln!(
             "camera {:<8} {} {}x{} params {:?}",
-            c.camera_id, c.model, c.width_px, c.height_px, c.params
+            c.camera_id,
+            c.model,
+            c.width_px,
+            c.height_px,
+            c.params
         );
     }
     let stat = |name: &str, v: &Option<mapdelta_map::summary::Stats>, unit: &str| {
         if let Some(v) = v {
-            println!(
+            outln!(
                 "{name:<15} min {:.3}, mean {:.3}, max {:.3}{unit}",
-                v.min, v.mean, v.max
+                v.min,
+                v.mean,
+                v.max
             );
         }
     };
     stat("descriptor L2", &s.descriptor_l2_norm, "");
-    println!("zero descr.     {}", s.zero_descriptors);
+    outln!("zero descr.     {}", s.zero_descriptors);
     stat("track length", &s.track_len, "");
     stat("reproj. error", &s.reproj_error_px, " px");
     stat(
@@ -286,13 +311,16 @@ fn inspect(file: &Path, json: bool) -> anyhow::Result<()> {
     stat("min distance", &s.min_distance_m, " m");
     stat("max distance", &s.max_distance_m, " m");
     match &s.free_space {
-        Some(fs) => println!("free space      {}", free_space_line(fs)),
-        None => println!("free space      none"),
+        Some(fs) => outln!("free space      {}", free_space_line(fs)),
+        None => outln!("free space      none"),
     }
     for sec in &s.sections {
-        println!(
+        outln!(
             "section {:<17} offset {:>12} length {:>12} crc32 {:#010x}",
-            sec.name, sec.offset, sec.length, sec.crc32
+            sec.name,
+            sec.offset,
+            sec.length,
+            sec.crc32
         );
     }
     Ok(())

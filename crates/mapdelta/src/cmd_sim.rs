@@ -58,7 +58,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     let m = &run.metrics;
-    println!(
+    outln!(
         "trial={} seed={} frames={} objects={} tp={} fp={} clean_frames={} clean_false_regions={}",
         args.trial,
         args.seed,
@@ -69,6 +69,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         m.clean_frames,
         m.clean_false_regions
     );
-    println!("{}", m.summary_line());
+    outln!("{}", m.summary_line());
     Ok(())
 }

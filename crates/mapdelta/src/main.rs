@@ -3,6 +3,18 @@
 
 use clap::{Parser, Subcommand};
 
+/// `println!` for command output: a closed stdout (`mapdelta map inspect F | head`) ends the
+/// process quietly with success, as a reader that stopped reading asked; another write error
+/// ends it with a message. (`println!` would panic on both.)
+macro_rules! outln {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        if let Err(e) = writeln!(std::io::stdout().lock(), $($arg)*) {
+            $crate::stdout_failed(&e);
+        }
+    }};
+}
+
 mod cmd_classify;
 mod cmd_demo;
 mod cmd_features;
@@ -54,8 +66,80 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("error: {err:#}");
+            if is_broken_pipe(&err) {
+                return std::process::ExitCode::SUCCESS;
+            }
+            eprintln!("error: {}", error_chain(&err));
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// Ends the process after stdout failed: quietly with success on a broken pipe (the reader
+/// has all it wanted), with a message and failure otherwise.
+fn stdout_failed(e: &std::io::Error) -> ! {
+    if e.kind() == std::io::ErrorKind::BrokenPipe {
+        std::process::exit(0);
+    }
+    eprintln!("error: writing to standard output: {e}");
+    std::process::exit(1);
+}
+
+/// Whether the error comes from writing to a closed pipe.
+fn is_broken_pipe(err: &anyhow::Error) -> bool {
+    err.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|e| e.kind() == std::io::ErrorKind::BrokenPipe)
+            || c.downcast_ref::<serde_json::Error>()
+                .and_then(|e| e.io_error_kind())
+                .is_some_and(|k| k == std::io::ErrorKind::BrokenPipe)
+    })
+}
+
+/// The error and its causes, `outer: inner: root`, each said once: a cause whose text the
+/// message before it already contains (an error that prints its source) is not repeated.
+fn error_chain(err: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in err.chain() {
+        let text = cause.to_string();
+        if text.is_empty() || out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(Debug, thiserror::Error)]
+    #[error("{path}: cannot read: {source}")]
+    struct Prints {
+        path: &'static str,
+        #[source]
+        source: std::io::Error,
+    }
+
+    #[test]
+    fn a_cause_is_said_once_even_when_the_error_prints_it() {
+        let inner = std::io::Error::new(std::io::ErrorKind::NotFound, "No such file");
+        let err = anyhow::Error::new(Prints {
+            path: "rig.toml",
+            source: inner,
+        })
+        .context("reading the rig file");
+        assert_eq!(
+            error_chain(&err),
+            "reading the rig file: rig.toml: cannot read: No such file"
+        );
+        assert!(!is_broken_pipe(&err));
+        let pipe = anyhow::Error::new(std::io::Error::from(std::io::ErrorKind::BrokenPipe))
+            .context("printing");
+        assert!(is_broken_pipe(&pipe));
     }
 }

@@ -521,6 +521,10 @@ pub struct FrameRow {
 /// A malformed `frames.csv`.
 #[derive(Debug, thiserror::Error)]
 pub enum FramesCsvError {
+    /// The path is not a readable regular file (a FIFO or device is refused, never waited
+    /// on); the error names the file.
+    #[error(transparent)]
+    File(#[from] mapdelta_files::FileError),
     /// Reading failed.
     #[error("{path}: cannot read: {source}")]
     Io {
@@ -541,11 +545,15 @@ pub enum FramesCsvError {
     },
 }
 
+/// Largest `frames.csv` read, bytes (a day of frames at 30 Hz is about 100 MB).
+pub const MAX_FRAMES_CSV_BYTES: u64 = 256 << 20;
+
 /// Read `frames.csv` (header `seq,time_usec,filename`).
 pub fn read_frames_csv(path: &Path) -> Result<Vec<FrameRow>, FramesCsvError> {
-    let text = std::fs::read_to_string(path).map_err(|source| FramesCsvError::Io {
+    let bytes = mapdelta_files::read_regular(path, MAX_FRAMES_CSV_BYTES, "frames.csv")?;
+    let text = String::from_utf8(bytes).map_err(|e| FramesCsvError::Io {
         path: path.to_path_buf(),
-        source,
+        source: std::io::Error::new(std::io::ErrorKind::InvalidData, e.utf8_error()),
     })?;
     parse_frames_csv(&text, path)
 }
@@ -569,14 +577,21 @@ pub fn parse_frames_csv(text: &str, path: &Path) -> Result<Vec<FrameRow>, Frames
         }
         None => return Err(err(1, "empty file".into())),
     }
+    let mut last_time: Option<(usize, u64)> = None;
     for (i, line) in lines {
         let n = i + 1;
         if line.trim().is_empty() {
             continue;
         }
-        let mut f = line.splitn(3, ',');
-        let (Some(seq), Some(t), Some(name)) = (f.next(), f.next(), f.next()) else {
-            return Err(err(n, format!("expected 3 fields, got {line:?}")));
+        let fields: Vec<&str> = line.split(',').collect();
+        let [seq, t, name] = fields[..] else {
+            return Err(err(
+                n,
+                format!(
+                    "expected 3 fields seq,time_usec,filename, got {} in {line:?} (a file name cannot hold a comma)",
+                    fields.len()
+                ),
+            ));
         };
         let seq = seq
             .trim()
@@ -586,6 +601,15 @@ pub fn parse_frames_csv(text: &str, path: &Path) -> Result<Vec<FrameRow>, Frames
             .trim()
             .parse::<u64>()
             .map_err(|e| err(n, format!("time_usec {t:?}: {e}")))?;
+        if let Some((prev_line, prev)) = last_time {
+            if time_usec < prev {
+                return Err(err(
+                    n,
+                    format!("time_usec {time_usec} is earlier than line {prev_line}'s {prev}: rows must be in capture order"),
+                ));
+            }
+        }
+        last_time = Some((n, time_usec));
         rows.push(FrameRow {
             seq,
             time_usec,
@@ -771,6 +795,30 @@ mod tests {
         .expect_err("bad seq");
         assert!(bad.to_string().starts_with("frames.csv:3: seq"), "{bad}");
         assert!(parse_frames_csv("a,b\n", p).is_err());
+        let extra = parse_frames_csv(
+            "seq,time_usec,filename\n0,1717254601936598,frames/0000.jpg,x\n",
+            p,
+        )
+        .map(|_| ())
+        .expect_err("a fourth column is not part of the file name");
+        assert!(
+            extra
+                .to_string()
+                .starts_with("frames.csv:2: expected 3 fields"),
+            "{extra}"
+        );
+        let order = parse_frames_csv(
+            "seq,time_usec,filename\n0,1717254601936598,a.jpg\n1,1717254600000000,b.jpg\n",
+            p,
+        )
+        .map(|_| ())
+        .expect_err("time going backwards");
+        assert!(
+            order
+                .to_string()
+                .starts_with("frames.csv:3: time_usec 1717254600000000 is earlier than line 2's"),
+            "{order}"
+        );
     }
 }
 

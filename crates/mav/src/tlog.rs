@@ -30,6 +30,10 @@ pub const STAMP_LEN: usize = 8;
 /// I/O failure reading or writing a `.tlog` (damaged content is not an error: see [`TlogIssue`]).
 #[derive(Debug, thiserror::Error)]
 pub enum TlogError {
+    /// The path is not a readable regular file (a FIFO or device is refused, never waited
+    /// on); the error names the file.
+    #[error(transparent)]
+    File(#[from] mapdelta_files::FileError),
     /// Opening or reading failed.
     #[error("{path}: read failed at byte {offset}: {source}")]
     Read {
@@ -191,11 +195,7 @@ pub struct TlogReader<R> {
 impl TlogReader<File> {
     /// Open a file.
     pub fn open(path: &Path, cfg: TlogReaderConfig) -> Result<Self, TlogError> {
-        let f = File::open(path).map_err(|source| TlogError::Read {
-            path: path.to_path_buf(),
-            offset: 0,
-            source,
-        })?;
+        let f = mapdelta_files::open_regular(path)?;
         Ok(Self::with_name(f, path, cfg))
     }
 }

@@ -30,6 +30,9 @@ pub enum OverloadPolicy {
     Block,
 }
 
+/// Deepest queue accepted by [`PipelineConfig::validate`], frames.
+pub const MAX_QUEUE_FRAMES: usize = 1024;
+
 /// Queues, workers and pairing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -201,6 +204,20 @@ impl PipelineConfig {
                 return Err(InvalidKey::new(field, "must be at least 1"));
             }
         }
+        // A queue holds whole frames (encoded, then decoded at several MB each): a bound far
+        // above any useful depth, and far below what the channel implementation accepts.
+        for (field, v) in [
+            ("pipeline.frame_queue", p.frame_queue),
+            ("pipeline.compute_queue", p.compute_queue),
+            ("pipeline.result_queue", p.result_queue),
+        ] {
+            if v > MAX_QUEUE_FRAMES {
+                return Err(InvalidKey::new(
+                    field,
+                    format!("{v} is more than {MAX_QUEUE_FRAMES} frames"),
+                ));
+            }
+        }
         if p.compute_workers > 64 {
             return Err(InvalidKey::new(
                 "pipeline.compute_workers",
@@ -304,6 +321,19 @@ mod tests {
             differ.is_empty(),
             "config/mapdelta.toml differs from the built-in defaults in: {differ:?}"
         );
+    }
+
+    #[test]
+    fn queue_depths_are_bounded_before_any_channel_is_made() {
+        for key in ["frame_queue", "compute_queue", "result_queue"] {
+            let text = format!("[pipeline]\n{key} = 2305843009213693952\n");
+            let err =
+                PipelineConfig::from_toml_str(&text, Path::new("x.toml")).expect_err("2^61 frames");
+            assert_eq!(err.key, format!("pipeline.{key}"));
+            assert!(err.reason.contains("more than 1024 frames"), "{err}");
+        }
+        let ok = format!("[pipeline]\nframe_queue = {MAX_QUEUE_FRAMES}\n");
+        PipelineConfig::from_toml_str(&ok, Path::new("x.toml")).expect("at the bound");
     }
 
     #[test]

@@ -33,11 +33,14 @@ pub mod runner;
 pub mod sink;
 pub mod source;
 pub mod stages;
+pub mod timeline;
 pub mod worker;
 
 pub use config::{OverloadPolicy, PipelineConfig};
 pub use counters::{CounterSnapshot, Counters, DropReason, Stage, StageTimes};
-pub use runner::{replay_flight, run_pipeline, PipelineParts, RunStats, RunSummary, Speed};
+pub use runner::{
+    replay_flight, replay_flight_until, run_pipeline, PipelineParts, RunStats, RunSummary, Speed,
+};
 pub use sink::{DetectionRecord, DetectionSink, FrameResult, ImageSink, JsonlSink, PngDirSink};
 pub use source::{FlightDir, FrameBytes, FrameData, FrameTime, SourceFrame};
 pub use stages::Detector;

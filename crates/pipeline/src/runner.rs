@@ -624,9 +624,17 @@ pub enum Speed {
     Factor(f64),
 }
 
-/// A replay speed that is neither `max` nor a positive factor.
+impl Speed {
+    /// Slowest factor accepted (a thousand times slower than flown).
+    pub const MIN_FACTOR: f64 = 1e-3;
+    /// Fastest factor accepted (use `max` for as fast as possible).
+    pub const MAX_FACTOR: f64 = 1e3;
+}
+
+/// A replay speed that is neither `max` nor a factor in
+/// [[`Speed::MIN_FACTOR`], [`Speed::MAX_FACTOR`]].
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("speed must be `max` or a positive factor like 1.0, got {given:?}")]
+#[error("speed must be `max` or a factor from 0.001 to 1000 like 1.0, got {given:?}")]
 pub struct SpeedError {
     /// What was given.
     pub given: String,
@@ -639,7 +647,7 @@ impl std::str::FromStr for Speed {
             return Ok(Speed::Max);
         }
         match s.parse::<f64>() {
-            Ok(f) if f.is_finite() && f > 0.0 => Ok(Speed::Factor(f)),
+            Ok(f) if (Self::MIN_FACTOR..=Self::MAX_FACTOR).contains(&f) => Ok(Speed::Factor(f)),
             _ => Err(SpeedError {
                 given: s.to_string(),
             }),
@@ -658,6 +666,8 @@ pub struct RunSummary {
     pub tlog: TlogStats,
     /// Telemetry ingest counters.
     pub ingest: IngestStats,
+    /// Implausible receive stamps replaced before pacing and ingest.
+    pub timeline: crate::timeline::TimelineStats,
     /// Wall time, seconds.
     pub wall_s: f64,
 }
@@ -685,11 +695,15 @@ impl std::fmt::Display for RunSummary {
         }
         writeln!(
             f,
-            "telemetry: {} messages (bad crc {}, truncated {}, unknown {}), triggers {}",
+            "telemetry: {} messages (bad crc {}, truncated {}, unknown {}, {} resyncs skipping {} bytes, {} stamps out of order, {} implausible), triggers {}",
             self.tlog.messages,
             self.tlog.bad_crc,
             self.tlog.truncated,
             self.tlog.unknown_message,
+            self.tlog.resyncs,
+            self.tlog.bytes_skipped,
+            self.timeline.out_of_order,
+            self.timeline.outliers,
             self.ingest.triggers
         )?;
         let parts: Vec<String> = Stage::ALL
@@ -710,13 +724,19 @@ struct Pacing {
     start: Instant,
     /// The earliest tlog stamp or frame time, UNIX µs.
     t0_us: u64,
+    /// Events stamped later are due at this time, UNIX µs.
+    t_end_us: u64,
 }
 
 impl Pacing {
-    /// When an event recorded at `t_us` is due at `factor` times the recorded speed.
+    /// When an event recorded at `t_us` is due at `factor` times the recorded speed (a time
+    /// past `t_end_us` counts as `t_end_us`; a factor is at least [`Speed::MIN_FACTOR`]).
     fn at(&self, t_us: u64, factor: f64) -> Instant {
-        let rel_s = t_us.saturating_sub(self.t0_us) as f64 / 1e6 / factor;
-        self.start + Duration::from_secs_f64(rel_s)
+        let rel_s = t_us.min(self.t_end_us).saturating_sub(self.t0_us) as f64
+            / 1e6
+            / factor.max(Speed::MIN_FACTOR);
+        let rel = Duration::try_from_secs_f64(rel_s).unwrap_or(Duration::from_secs(86_400 * 365));
+        self.start.checked_add(rel).unwrap_or(self.start)
     }
 }
 
@@ -724,17 +744,41 @@ impl Pacing {
 /// forced to [`OverloadPolicy::Block`] so that every frame is processed.
 pub async fn replay_flight<D: AsRef<[u8]> + Send + Sync + 'static>(
     flight: &FlightDir,
+    parts: PipelineParts<D>,
+    speed: Speed,
+    sink: Box<dyn DetectionSink>,
+    stats: Arc<RunStats>,
+) -> Result<RunSummary, PipelineError> {
+    // A sender that is never used: the replay is never stopped early.
+    let (_never, stop) = tokio::sync::watch::channel(false);
+    replay_flight_until(flight, parts, speed, sink, stats, stop).await
+}
+
+/// [`replay_flight`] that stops reading frames once `stop` turns `true` (SIGINT, SIGTERM):
+/// the frames already read go through every stage and reach the sink, which then finishes as
+/// at the end of the flight; [`RunSummary::counters`] tells how many frames were read.
+pub async fn replay_flight_until<D: AsRef<[u8]> + Send + Sync + 'static>(
+    flight: &FlightDir,
     mut parts: PipelineParts<D>,
     speed: Speed,
     sink: Box<dyn DetectionSink>,
     stats: Arc<RunStats>,
+    stop: tokio::sync::watch::Receiver<bool>,
 ) -> Result<RunSummary, PipelineError> {
     let wall = std::time::Instant::now();
     let tlog_cfg = TlogReaderConfig {
         filter: parts.cfg.ingest.filter,
         ..TlogReaderConfig::default()
     };
-    let (messages, tlog_stats) = flight.read_telemetry(tlog_cfg)?;
+    let (mut messages, tlog_stats) = flight.read_telemetry(tlog_cfg)?;
+    let timeline = crate::timeline::plausible_timeline(&mut messages);
+    if timeline != crate::timeline::TimelineStats::default() {
+        tracing::warn!(
+            outliers = timeline.outliers,
+            out_of_order = timeline.out_of_order,
+            "implausible telemetry stamps replaced by the last plausible one"
+        );
+    }
     let frames = flight.source_frames();
     if speed == Speed::Max {
         parts.cfg.pipeline.overload = OverloadPolicy::Block;
@@ -752,9 +796,18 @@ pub async fn replay_flight<D: AsRef<[u8]> + Send + Sync + 'static>(
         }))
         .min()
         .unwrap_or(0);
+    // A frame is paced no later than a minute after the last telemetry record: a frame time
+    // far in the future must not stall the replay.
+    let t_end_us = messages
+        .iter()
+        .map(|m| m.recv_unix_us)
+        .max()
+        .unwrap_or(t0_us)
+        .saturating_add(crate::timeline::MAX_UNCONFIRMED_JUMP_US);
     let pacing = Pacing {
         start: Instant::now(),
         t0_us,
+        t_end_us,
     };
     let ingest = replay_telemetry(messages, telemetry.clone(), stats.clone(), speed, pacing);
     let ingest_task = tokio::spawn(ingest.instrument(tracing::info_span!("mavlink_ingest")));
@@ -765,6 +818,7 @@ pub async fn replay_flight<D: AsRef<[u8]> + Send + Sync + 'static>(
         stats.clone(),
         speed,
         pacing,
+        stop,
     ));
 
     let run = run_pipeline(frame_rx, telemetry.clone(), parts, sink, stats.clone()).await;
@@ -777,6 +831,7 @@ pub async fn replay_flight<D: AsRef<[u8]> + Send + Sync + 'static>(
         stage_medians_us: stats.stages.medians(),
         tlog: tlog_stats,
         ingest: telemetry.stats(),
+        timeline,
         wall_s: wall.elapsed().as_secs_f64(),
     })
 }
@@ -814,17 +869,28 @@ async fn replay_frames(
     stats: Arc<RunStats>,
     speed: Speed,
     pacing: Pacing,
+    mut stop: tokio::sync::watch::Receiver<bool>,
 ) {
     for f in frames {
+        if *stop.borrow() {
+            break;
+        }
         if let (Speed::Factor(k), FrameTime::Stamped(t)) = (speed, f.time) {
-            tokio::time::sleep_until(pacing.at(t, k)).await;
+            tokio::select! {
+                () = tokio::time::sleep_until(pacing.at(t, k)) => {}
+                () = stopped(&mut stop) => break,
+            }
         }
         stats.counters.frame_in();
         let inc = Incoming::new(f.load().await);
         match speed {
             Speed::Max => {
-                if tx.send(inc).await.is_err() {
-                    break;
+                tokio::select! {
+                    sent = tx.send(inc) => if sent.is_err() { break },
+                    () = stopped(&mut stop) => {
+                        stats.counters.dropped(DropReason::Shutdown);
+                        break;
+                    }
                 }
             }
             Speed::Factor(_) => match tx.try_send(inc) {
@@ -837,6 +903,13 @@ async fn replay_frames(
                 Err(mpsc::error::TrySendError::Closed(_)) => break,
             },
         }
+    }
+}
+
+/// Resolves once `stop` is `true`; never, if its sender is gone while `false`.
+async fn stopped(stop: &mut tokio::sync::watch::Receiver<bool>) {
+    if stop.wait_for(|s| *s).await.is_err() {
+        std::future::pending::<()>().await;
     }
 }
 
@@ -1001,5 +1074,26 @@ mod tests {
         assert!("0".parse::<Speed>().is_err());
         assert!("fast".parse::<Speed>().is_err());
         assert!("-1".parse::<Speed>().is_err());
+        // Would overflow a Duration when pacing.
+        assert!("1e-300".parse::<Speed>().is_err());
+        assert!("1e300".parse::<Speed>().is_err());
+        assert!("NaN".parse::<Speed>().is_err());
+    }
+
+    #[test]
+    fn pacing_never_schedules_past_the_end_of_the_recording() {
+        let start = Instant::now();
+        let p = Pacing {
+            start,
+            t0_us: 1_000_000,
+            t_end_us: 61_000_000,
+        };
+        assert_eq!(p.at(31_000_000, 1.0), start + Duration::from_secs(30));
+        assert_eq!(p.at(u64::MAX, 1.0), start + Duration::from_secs(60));
+        assert_eq!(p.at(0, 1.0), start);
+        assert_eq!(
+            p.at(61_000_000, 1e-300),
+            start + Duration::from_secs(60_000)
+        );
     }
 }

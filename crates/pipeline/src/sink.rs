@@ -3,7 +3,6 @@
 //! [`ImageSink`] trait for annotated images and its PNG directory sink.
 
 use std::collections::BTreeMap;
-use std::io::Write;
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
@@ -278,6 +277,9 @@ impl FrameResult {
 /// A sink error.
 #[derive(Debug, thiserror::Error)]
 pub enum SinkError {
+    /// The output file could not be created, written or put in place (the error names it).
+    #[error(transparent)]
+    File(#[from] mapdelta_files::FileError),
     /// Writing failed.
     #[error("{}: {source}", path.display())]
     Io {
@@ -307,24 +309,26 @@ pub trait DetectionSink: Send {
     fn finish(&mut self) -> Result<(), SinkError>;
 }
 
-/// Writes one [`DetectionRecord`] per line.
+/// Writes one [`DetectionRecord`] (and [`ChangeRecord`]) per line.
+///
+/// The file is written as `NAME.partial` beside `NAME` and renamed over it when the stream
+/// finishes ([`mapdelta_files::AtomicFile`]): a run that fails leaves the previous output
+/// intact. Each frame's lines are flushed to the operating system as the frame completes, so
+/// a killed run leaves every completed frame in `NAME.partial`.
 #[derive(Debug)]
 pub struct JsonlSink {
     path: PathBuf,
-    out: std::io::BufWriter<std::fs::File>,
+    out: Option<mapdelta_files::AtomicFile>,
     records: u64,
 }
 
 impl JsonlSink {
-    /// Creates (truncates) `path`.
+    /// Starts writing `path` (see the type's docs); `path` must be a regular file or absent.
     pub fn create(path: &Path) -> Result<Self, SinkError> {
-        let f = std::fs::File::create(path).map_err(|source| SinkError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let out = mapdelta_files::AtomicFile::create(path)?;
         Ok(Self {
             path: path.to_path_buf(),
-            out: std::io::BufWriter::new(f),
+            out: Some(out),
             records: 0,
         })
     }
@@ -333,32 +337,45 @@ impl JsonlSink {
     pub fn records(&self) -> u64 {
         self.records
     }
+
+    fn out(&mut self) -> Result<&mut mapdelta_files::AtomicFile, SinkError> {
+        let path = self.path.clone();
+        self.out.as_mut().ok_or_else(|| SinkError::Io {
+            path,
+            source: std::io::Error::other("the detections file was already finished"),
+        })
+    }
 }
 
 impl DetectionSink for JsonlSink {
     fn frame(&mut self, result: &FrameResult) -> Result<(), SinkError> {
-        let mut lines = Vec::with_capacity(result.regions.len() + result.changes.len());
+        let mut text = String::new();
+        let mut lines = 0u64;
         for rec in result.records() {
-            lines.push(serde_json::to_string(&rec)?);
+            text.push_str(&serde_json::to_string(&rec)?);
+            text.push('\n');
+            lines += 1;
         }
         for rec in result.change_records() {
-            lines.push(serde_json::to_string(&rec)?);
+            text.push_str(&serde_json::to_string(&rec)?);
+            text.push('\n');
+            lines += 1;
         }
-        for line in lines {
-            writeln!(self.out, "{line}").map_err(|source| SinkError::Io {
-                path: self.path.clone(),
-                source,
-            })?;
-            self.records += 1;
-        }
+        let out = self.out()?;
+        out.write_all(text.as_bytes())?;
+        out.flush()?;
+        self.records += lines;
         Ok(())
     }
 
     fn finish(&mut self) -> Result<(), SinkError> {
-        self.out.flush().map_err(|source| SinkError::Io {
-            path: self.path.clone(),
-            source,
-        })
+        match self.out.take() {
+            Some(out) => {
+                out.commit()?;
+                Ok(())
+            }
+            None => Ok(()),
+        }
     }
 }
 

@@ -114,9 +114,7 @@ impl SourceFrame {
     /// [`FrameReadError`], to be counted as a `read` drop when the frame reaches compute.
     pub async fn load(self) -> FrameBytes {
         let encoded = match self.data {
-            FrameData::File(path) => tokio::fs::read(&path)
-                .await
-                .map_err(|source| FrameReadError { path, source }),
+            FrameData::File(path) => read_frame_file(path).await,
             FrameData::Encoded(bytes) => Ok(bytes),
         };
         FrameBytes {
@@ -127,14 +125,37 @@ impl SourceFrame {
     }
 }
 
+/// Reads a frame's image file on tokio's blocking pool: a regular file only (a FIFO would
+/// block the read forever) of at most [`mapdelta_imageio::ImageLimits::DEFAULT`]'s file size.
+async fn read_frame_file(path: PathBuf) -> Result<Vec<u8>, FrameReadError> {
+    let max = mapdelta_imageio::ImageLimits::DEFAULT.max_file_bytes;
+    let read_path = path.clone();
+    match tokio::task::spawn_blocking(move || {
+        mapdelta_files::read_regular(&read_path, max, "a frame image")
+    })
+    .await
+    {
+        Ok(Ok(bytes)) => Ok(bytes),
+        Ok(Err(source)) => Err(FrameReadError { path, source }),
+        Err(join) => Err(FrameReadError {
+            path: path.clone(),
+            source: mapdelta_files::FileError::Io {
+                path,
+                action: "read",
+                source: std::io::Error::other(join.to_string()),
+            },
+        }),
+    }
+}
+
 /// An image file a source could not read.
 #[derive(Debug, thiserror::Error)]
-#[error("{}: {source}", path.display())]
+#[error("{source}")]
 pub struct FrameReadError {
     /// The file.
     pub path: PathBuf,
-    /// Cause.
-    pub source: std::io::Error,
+    /// Cause (it names the file).
+    pub source: mapdelta_files::FileError,
 }
 
 /// A frame as the source stage hands it to the pipeline: the encoded image's bytes are in

@@ -47,16 +47,18 @@ pub struct DecodedFrame {
     pub grey: GreyImage,
 }
 
-/// Decodes a JPEG or PNG; with `expected_size_px` = (width, height) a different size is a
-/// drop (`image_size`): intrinsics are only valid for their own image size.
+/// Decodes a whole JPEG or PNG within the default pixel budget
+/// ([`mapdelta_imageio::ImageLimits::DEFAULT`]); a truncated or corrupt file is a `decode`
+/// drop, never data. With `expected_size_px` = (width, height) a different size is a drop
+/// (`image_size`), found from the header before any pixel is decoded: intrinsics are only
+/// valid for their own image size.
 pub fn decode_frame(
     bytes: &[u8],
     expected_size_px: Option<(u32, u32)>,
 ) -> Result<DecodedFrame, FrameDrop> {
-    let img = image::load_from_memory(bytes)
-        .map_err(|e| FrameDrop::new(DropReason::Decode, e.to_string()))?;
-    let rgb = img.to_rgb8();
-    let (w, h) = rgb.dimensions();
+    let decode_drop =
+        |e: mapdelta_imageio::DecodeError| FrameDrop::new(DropReason::Decode, e.to_string());
+    let (_, w, h) = mapdelta_imageio::probe(bytes).map_err(decode_drop)?;
     if let Some((ew, eh)) = expected_size_px {
         if (w, h) != (ew, eh) {
             return Err(FrameDrop::new(
@@ -65,6 +67,10 @@ pub fn decode_frame(
             ));
         }
     }
+    let img = mapdelta_imageio::decode(bytes, &mapdelta_imageio::ImageLimits::DEFAULT)
+        .map_err(decode_drop)?;
+    let rgb = img.to_rgb8();
+    let (w, h) = rgb.dimensions();
     let grey = GreyImage::from_rgb(w as usize, h as usize, rgb.as_raw())
         .map_err(|e| FrameDrop::new(DropReason::Decode, e.to_string()))?;
     Ok(DecodedFrame { rgb, grey })
@@ -244,6 +250,18 @@ mod tests {
         assert_eq!(e.reason, DropReason::Decode);
         let e = decode_frame(&bytes[..bytes.len() / 2], None).expect_err("truncated");
         assert_eq!(e.reason, DropReason::Decode);
+        // A JPEG cut short: the image crate alone decodes it with a grey bottom.
+        let rgb = RgbImage::from_fn(64, 48, |x, y| {
+            image::Rgb([(x * 4) as u8, (y * 5) as u8, 40])
+        });
+        let mut jpeg = std::io::Cursor::new(Vec::new());
+        rgb.write_to(&mut jpeg, image::ImageFormat::Jpeg)
+            .expect("encode");
+        let jpeg = jpeg.into_inner();
+        assert!(image::load_from_memory(&jpeg[..jpeg.len() * 2 / 3]).is_ok());
+        let e = decode_frame(&jpeg[..jpeg.len() * 2 / 3], None).expect_err("truncated JPEG");
+        assert_eq!(e.reason, DropReason::Decode);
+        assert!(e.message.contains("truncated JPEG"), "{}", e.message);
     }
 
     #[test]

@@ -61,15 +61,10 @@ pub enum SiftError {
         /// Image height, pixels.
         image_height: usize,
     },
-    /// The image file could not be decoded.
-    #[error("cannot decode image {path}: {source}")]
-    Decode {
-        /// File path.
-        path: PathBuf,
-        /// Decoder error.
-        #[source]
-        source: image::ImageError,
-    },
+    /// The image file could not be read or is not an acceptable image (truncated, over the
+    /// pixel budget, not JPEG or PNG); the error names the file.
+    #[error(transparent)]
+    Image(#[from] mapdelta_imageio::ReadImageError),
     /// A file could not be read or written.
     #[error("I/O error on {path}: {source}")]
     Io {

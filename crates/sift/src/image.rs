@@ -59,26 +59,26 @@ impl GreyImage {
         })
     }
 
-    /// Decodes an image file (JPEG or PNG) and converts it to grey as COLMAP does.
+    /// Decodes an image file (JPEG or PNG) and converts it to grey as COLMAP does. The file
+    /// must be a regular file and a whole image within [`mapdelta_imageio::ImageLimits::DEFAULT`].
     ///
     /// Note: COLMAP 3.8 decodes JPEG through FreeImage/libjpeg with the fast integer IDCT and
     /// without "fancy" chroma upsampling; the `image` crate decodes with the accurate IDCT, so
     /// pixel values can differ by a few levels (see `docs/sift.md`).
     pub fn open(path: &Path) -> Result<Self, SiftError> {
-        let bytes = std::fs::read(path).map_err(|source| SiftError::Io {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        Self::decode(&bytes).map_err(|source| SiftError::Decode {
-            path: path.to_path_buf(),
-            source,
-        })
+        let img = mapdelta_imageio::read_image(path, &mapdelta_imageio::ImageLimits::DEFAULT)?;
+        Ok(Self::from_dynamic(img))
     }
 
-    /// Decodes an encoded image (JPEG or PNG) held in memory.
-    pub fn decode(bytes: &[u8]) -> Result<Self, image::ImageError> {
-        let img = image::load_from_memory(bytes)?;
-        Ok(match img {
+    /// Decodes an encoded image (JPEG or PNG) held in memory, within the default limits.
+    pub fn decode(bytes: &[u8]) -> Result<Self, mapdelta_imageio::DecodeError> {
+        let img = mapdelta_imageio::decode(bytes, &mapdelta_imageio::ImageLimits::DEFAULT)?;
+        Ok(Self::from_dynamic(img))
+    }
+
+    /// Converts a decoded image to grey as COLMAP does (grey images are taken as they are).
+    pub fn from_dynamic(img: image::DynamicImage) -> Self {
+        match img {
             image::DynamicImage::ImageLuma8(g) => {
                 let (w, h) = (g.width() as usize, g.height() as usize);
                 Self {
@@ -101,7 +101,7 @@ impl GreyImage {
                     pixels,
                 }
             }
-        })
+        }
     }
 
     /// Width, pixels.
