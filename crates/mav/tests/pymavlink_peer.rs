@@ -25,22 +25,28 @@ fn peers_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/peers")
 }
 
-/// Fail (not skip) with a clear message when the peer is not installed.
-fn require_pymavlink() {
+/// Whether the Python peer can run. When it cannot, the test says it is skipped and why, or
+/// fails when `MAPDELTA_REQUIRE_SHARED` is set (CI, whose `.ci/run` installs the peers).
+fn pymavlink_available() -> bool {
     let out = std::process::Command::new("python3")
         .args(["-c", "import pymavlink, pymap3d, numpy"])
         .output();
-    match out {
-        Ok(o) if o.status.success() => {}
-        Ok(o) => panic!(
+    let why = match out {
+        Ok(o) if o.status.success() => return true,
+        Ok(o) => format!(
             "python3 is present but `import pymavlink, pymap3d, numpy` failed ({}): \
              install the test peers with `pip install -r scripts/ci/requirements.txt`",
             String::from_utf8_lossy(&o.stderr).trim()
         ),
         Err(e) => {
-            panic!("python3 is required for the pymavlink peer tests and could not be run: {e}")
+            format!("python3 is required for the pymavlink peer tests and could not be run: {e}")
         }
+    };
+    if mapdelta_testdata::required() {
+        panic!("{why}");
     }
+    eprintln!("SKIPPED: {why}");
+    false
 }
 
 fn free_udp_port() -> u16 {
@@ -51,7 +57,9 @@ fn free_udp_port() -> u16 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn px4_like_udp_stream_is_ingested_and_triggers_pair_with_the_true_pose() {
     mapdelta_testdata::require_shared!("fixtures/chimney");
-    require_pymavlink();
+    if !pymavlink_available() {
+        return;
+    }
     let tmp = tempfile::tempdir().expect("tempdir");
     let expected_path = tmp.path().join("expected.json");
     let recorded_path = tmp.path().join("recorded.tlog");
@@ -172,7 +180,9 @@ async fn px4_like_udp_stream_is_ingested_and_triggers_pair_with_the_true_pose() 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn our_tlog_writer_output_is_read_back_by_pymavlink() {
     mapdelta_testdata::require_shared!("fixtures/chimney");
-    require_pymavlink();
+    if !pymavlink_available() {
+        return;
+    }
     let tmp = tempfile::tempdir().expect("tempdir");
     let out_path = tmp.path().join("written.tlog");
     let expected_path = tmp.path().join("expected.json");
