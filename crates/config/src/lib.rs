@@ -126,6 +126,94 @@ where
     check(raw).map_err(|e| e.in_file(path))
 }
 
+/// Prefix of the environment variables that override config keys:
+/// `MAPDELTA_<SECTION>__<KEY>` (more `__` for deeper tables), e.g. `MAPDELTA_MAVLINK__URL`.
+pub const ENV_PREFIX: &str = "MAPDELTA_";
+
+/// The config keys that `vars` override: `(dotted key, value, variable name)` for every
+/// variable named `MAPDELTA_A__B[__C...]` (lower-cased to `a.b.c`); other variables (without
+/// a `__`) are not overrides.
+pub fn env_overrides(
+    vars: impl IntoIterator<Item = (String, String)>,
+) -> Vec<(Vec<String>, String, String)> {
+    let mut out: Vec<_> = vars
+        .into_iter()
+        .filter_map(|(name, value)| {
+            let rest = name.strip_prefix(ENV_PREFIX)?;
+            let parts: Vec<String> = rest.split("__").map(str::to_ascii_lowercase).collect();
+            (parts.len() >= 2 && parts.iter().all(|p| !p.is_empty()))
+                .then_some((parts, value, name))
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+/// An override's value as TOML: a number, boolean, array or quoted string if it parses as
+/// one, else the text as a string (`udpin:0.0.0.0:14540`).
+fn env_value(raw: &str) -> toml::Value {
+    toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_string()))
+}
+
+/// [`parse`] with environment overrides (see [`env_overrides`]) applied over the file's
+/// values; an error caused by an override names its variable.
+pub fn parse_with_env<R, T>(
+    text: &str,
+    path: &Path,
+    vars: impl IntoIterator<Item = (String, String)>,
+    check: impl FnOnce(R) -> Result<T, InvalidKey>,
+) -> Result<T, ConfigFileError>
+where
+    R: DeserializeOwned,
+{
+    let overrides = env_overrides(vars);
+    if overrides.is_empty() {
+        return parse(text, path, check);
+    }
+    let mut table: toml::Table = toml::from_str(text).map_err(|e| parse_error(text, path, &e))?;
+    let names: Vec<&str> = overrides.iter().map(|(_, _, n)| n.as_str()).collect();
+    for (keys, value, name) in &overrides {
+        let mut t = &mut table;
+        for k in &keys[..keys.len() - 1] {
+            let entry = t
+                .entry(k.clone())
+                .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+            let Some(inner) = entry.as_table_mut() else {
+                return Err(ConfigFileError {
+                    path: path.to_path_buf(),
+                    key: keys.join("."),
+                    reason: format!("{name}: {k} is not a table"),
+                });
+            };
+            t = inner;
+        }
+        if let Some(last) = keys.last() {
+            t.insert(last.clone(), env_value(value));
+        }
+    }
+    let raw: R = toml::Value::Table(table)
+        .try_into()
+        .map_err(|e: toml::de::Error| ConfigFileError {
+            path: path.to_path_buf(),
+            key: String::new(),
+            reason: format!(
+                "{} (with the environment overrides {})",
+                e.message().trim_end(),
+                names.join(", ")
+            ),
+        })?;
+    check(raw).map_err(|e| {
+        let mut err = e.in_file(path);
+        if let Some((_, _, name)) = overrides.iter().find(|(k, _, _)| k.join(".") == err.key) {
+            err.reason = format!("{} (from {name})", err.reason);
+        }
+        err
+    })
+}
+
 /// Deserializes a table whose missing keys take their values from `preset` instead of the
 /// type's [`Default`]: for a config section whose owner wants a named preset (the pipeline's
 /// `[sift]` is `SiftOptions::onboard` there, COLMAP's defaults elsewhere).
@@ -311,6 +399,45 @@ mod tests {
         assert!(e.reason.contains("ratio"), "{e}");
         let e = parse_outer("name = \"a\"\n[innr]\nratio = 1\n").expect_err("unknown table");
         assert_eq!(e.key, "innr");
+    }
+
+    #[test]
+    fn environment_variables_override_keys() {
+        let vars = |v: &[(&str, &str)]| -> Vec<(String, String)> {
+            v.iter()
+                .map(|(a, b)| (a.to_string(), b.to_string()))
+                .collect()
+        };
+        let o = env_overrides(vars(&[
+            ("MAPDELTA_INNER__RATIO", "0.7"),
+            ("MAPDELTA_REQUIRE_SHARED", "1"),
+            ("PATH", "/bin"),
+            ("MAPDELTA___X", "1"),
+        ]));
+        assert_eq!(o.len(), 1, "{o:?}");
+        assert_eq!(o[0].0, ["inner", "ratio"]);
+        let text = "name = \"a\"\n[inner]\nratio = 1.0\n";
+        let x = Path::new("x.toml");
+        let e = parse_with_env(text, x, vars(&[("MAPDELTA_NAME__X", "y")]), check)
+            .expect_err("name is not a table");
+        assert!(e.to_string().contains("MAPDELTA_NAME__X"), "{e}");
+        let parsed = parse_with_env(text, x, vars(&[("MAPDELTA_INNER__RATIO", "0.25")]), check)
+            .expect("override");
+        assert_eq!(parsed.inner.ratio, 0.25);
+        // A string that is no TOML value stays a string; a bad value names the variable.
+        let e = parse_with_env(
+            text,
+            Path::new("x.toml"),
+            vars(&[("MAPDELTA_INNER__RATIO", "5")]),
+            check,
+        )
+        .expect_err("out of range");
+        assert!(e.reason.contains("MAPDELTA_INNER__RATIO"), "{e}");
+        assert_eq!(
+            env_value("udpin:0.0.0.0:14540"),
+            toml::Value::String("udpin:0.0.0.0:14540".into())
+        );
+        assert_eq!(env_value("2"), toml::Value::Integer(2));
     }
 
     #[test]

@@ -212,10 +212,7 @@ fn scan(
         });
     }
     let mut pos = SEGMENT_HEADER_BYTES as usize;
-    loop {
-        let Some(h) = bytes.get(pos..pos + RECORD_HEADER_BYTES as usize) else {
-            break;
-        };
+    while let Some(h) = bytes.get(pos..pos + RECORD_HEADER_BYTES as usize) {
         let len = u32::from_le_bytes([h[0], h[1], h[2], h[3]]);
         let crc = u32::from_le_bytes([h[4], h[5], h[6], h[7]]);
         let mut seq_bytes = [0u8; 8];

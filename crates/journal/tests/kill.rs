@@ -79,16 +79,19 @@ fn records_acknowledged_before_a_kill_9_survive_it() {
             .spawn()
             .expect("spawn the writer");
         let stdout = child.stderr.take().expect("stderr");
-        let reader = std::thread::spawn(move || {
-            let mut acks = Vec::new();
-            for line in BufReader::new(stdout).lines() {
-                let Ok(line) = line else { break };
-                if let Some(n) = line.strip_prefix("ack ") {
-                    acks.push(n.parse::<u64>().expect("ack number"));
+        let reader = std::thread::Builder::new()
+            .name("writer-acks".into())
+            .spawn(move || {
+                let mut acks = Vec::new();
+                for line in BufReader::new(stdout).lines() {
+                    let Ok(line) = line else { break };
+                    if let Some(n) = line.strip_prefix("ack ") {
+                        acks.push(n.parse::<u64>().expect("ack number"));
+                    }
                 }
-            }
-            acks
-        });
+                acks
+            })
+            .expect("spawn the ack reader");
         // Let it write for 30..330 ms (so it has appended something), then SIGKILL.
         std::thread::sleep(Duration::from_millis(30 + next(&mut rng) % 300));
         child.kill().expect("kill -9");

@@ -16,16 +16,21 @@ macro_rules! outln {
 }
 
 mod cmd_classify;
+mod cmd_config;
 mod cmd_demo;
 mod cmd_features;
 mod cmd_map;
 mod cmd_replay;
+mod cmd_run;
 mod cmd_sim;
 
 /// mapdelta: tells a drone what has changed in a place it already mapped.
 #[derive(Debug, Parser)]
 #[command(version, about)]
 struct Cli {
+    /// Log line format.
+    #[arg(long, global = true, value_enum, default_value = "text")]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
 }
@@ -44,17 +49,42 @@ enum Command {
     Sim(cmd_sim::Args),
     /// Replay a recorded flight (frames + MAVLink log) through the detection pipeline.
     Replay(cmd_replay::Args),
+    /// Run the onboard service: live MAVLink and camera folder into the pipeline and journal.
+    Run(cmd_run::Args),
+    /// Check a config file or print the commented default.
+    Config(cmd_config::Args),
+}
+
+/// How log lines are written (to stderr).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum LogFormat {
+    /// Human-readable lines (colour only on a terminal, never with NO_COLOR).
+    Text,
+    /// One JSON object per line (journald, log shippers).
+    Json,
+}
+
+/// Logging to stderr: `RUST_LOG` if set, else `info` for the service (its lifecycle lines)
+/// and `warn` for the one-shot commands.
+fn init_logging(format: LogFormat, service: bool) {
+    use std::io::IsTerminal as _;
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| {
+        tracing_subscriber::EnvFilter::new(if service { "info" } else { "warn" })
+    });
+    let ansi = std::io::stderr().is_terminal() && std::env::var_os("NO_COLOR").is_none();
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(ansi);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
 }
 
 fn main() -> std::process::ExitCode {
-    tracing_subscriber::fmt()
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
-        )
-        .with_writer(std::io::stderr)
-        .init();
     let cli = Cli::parse();
+    init_logging(cli.log_format, matches!(cli.command, Command::Run(_)));
     let result = match cli.command {
         Command::Demo(args) => cmd_demo::run(args),
         Command::Map(args) => cmd_map::run(args),
@@ -62,6 +92,8 @@ fn main() -> std::process::ExitCode {
         Command::Classify(args) => cmd_classify::run(args),
         Command::Sim(args) => cmd_sim::run(args),
         Command::Replay(args) => cmd_replay::run(args),
+        Command::Run(args) => cmd_run::run(args),
+        Command::Config(args) => cmd_config::run(args),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

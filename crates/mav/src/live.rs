@@ -111,6 +111,18 @@ pub fn now_unix_us() -> u64 {
         .unwrap_or(0)
 }
 
+/// Where a link's messages go (the telemetry state the pairing reads).
+pub trait MessageSink: Send + Sync {
+    /// One received message (must not block for long: the link waits for it).
+    fn message(&self, m: &StampedMessage);
+}
+
+impl MessageSink for Mutex<TelemetryState> {
+    fn message(&self, m: &StampedMessage) {
+        self.lock().unwrap_or_else(|p| p.into_inner()).handle(m);
+    }
+}
+
 /// A connected link.
 pub struct LiveLink {
     cfg: LinkConfig,
@@ -210,11 +222,12 @@ impl LiveLink {
     }
 
     /// Run the link until `shutdown` turns true or the link fails: every message goes to the
-    /// `.tlog` recorder (if any), then into `state`, then (non-blocking, drops counted) to
-    /// `forward`. Returns the counters and the error that ended it, if any.
+    /// `.tlog` recorder (if any), then into `state` (a `Mutex<TelemetryState>` or any other
+    /// [`MessageSink`]), then (non-blocking, drops counted) to `forward`. Returns the counters
+    /// and the error that ended it, if any.
     pub async fn run(
         mut self,
-        state: Arc<Mutex<TelemetryState>>,
+        state: Arc<dyn MessageSink>,
         mut recorder: Option<TlogWriter<std::io::BufWriter<std::fs::File>>>,
         forward: Option<mpsc::Sender<StampedMessage>>,
         mut shutdown: watch::Receiver<bool>,
@@ -270,7 +283,7 @@ impl LiveLink {
                     recorder = None;
                 }
             }
-            state.lock().unwrap_or_else(|p| p.into_inner()).handle(&m);
+            state.message(&m);
             self.answer_timesync(&m).await;
             if let Some(tx) = forward.as_ref() {
                 if tx.try_send(m).is_err() {

@@ -42,7 +42,7 @@ async fn udpout_timesync_round_trips_recover_the_offset_and_requests_are_answere
         origin(),
     )));
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
-    let run = tokio::spawn(link.run(Arc::clone(&state), None, None, stop_rx));
+    let run = tokio::spawn(link.run(state.clone(), None, None, stop_rx));
 
     let vehicle = MavHeader {
         system_id: 1,

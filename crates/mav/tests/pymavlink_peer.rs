@@ -25,30 +25,6 @@ fn peers_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../scripts/peers")
 }
 
-/// Whether the Python peer can run. When it cannot, the test says it is skipped and why, or
-/// fails when `MAPDELTA_REQUIRE_SHARED` is set (CI, whose `.ci/run` installs the peers).
-fn pymavlink_available() -> bool {
-    let out = std::process::Command::new("python3")
-        .args(["-c", "import pymavlink, pymap3d, numpy"])
-        .output();
-    let why = match out {
-        Ok(o) if o.status.success() => return true,
-        Ok(o) => format!(
-            "python3 is present but `import pymavlink, pymap3d, numpy` failed ({}): \
-             install the test peers with `pip install -r scripts/ci/requirements.txt`",
-            String::from_utf8_lossy(&o.stderr).trim()
-        ),
-        Err(e) => {
-            format!("python3 is required for the pymavlink peer tests and could not be run: {e}")
-        }
-    };
-    if mapdelta_testdata::required() {
-        panic!("{why}");
-    }
-    eprintln!("SKIPPED: {why}");
-    false
-}
-
 fn free_udp_port() -> u16 {
     let s = std::net::UdpSocket::bind("127.0.0.1:0").expect("bind");
     s.local_addr().expect("addr").port()
@@ -57,7 +33,7 @@ fn free_udp_port() -> u16 {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn px4_like_udp_stream_is_ingested_and_triggers_pair_with_the_true_pose() {
     mapdelta_testdata::require_shared!("fixtures/chimney");
-    if !pymavlink_available() {
+    if !mapdelta_testdata::python_peers() {
         return;
     }
     let tmp = tempfile::tempdir().expect("tempdir");
@@ -80,7 +56,7 @@ async fn px4_like_udp_stream_is_ingested_and_triggers_pair_with_the_true_pose() 
     let state = Arc::new(Mutex::new(TelemetryState::new(IngestConfig::default(), o)));
     let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
     let recorder = TlogWriter::create(&recorded_path).expect("recorder");
-    let run = tokio::spawn(link.run(Arc::clone(&state), Some(recorder), None, stop_rx));
+    let run = tokio::spawn(link.run(state.clone(), Some(recorder), None, stop_rx));
 
     let child = tokio::process::Command::new("python3")
         .arg(peers_dir().join("mav_px4_sender.py"))
@@ -180,7 +156,7 @@ async fn px4_like_udp_stream_is_ingested_and_triggers_pair_with_the_true_pose() 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn our_tlog_writer_output_is_read_back_by_pymavlink() {
     mapdelta_testdata::require_shared!("fixtures/chimney");
-    if !pymavlink_available() {
+    if !mapdelta_testdata::python_peers() {
         return;
     }
     let tmp = tempfile::tempdir().expect("tempdir");

@@ -10,8 +10,11 @@
 
 use std::path::Path;
 
+pub use crate::service_config::{
+    CameraSection, CameraSource, JournalSection, MavlinkSection, OutputSection, ServiceSection,
+};
 use mapdelta_change::{ChangeError, ParallaxConfig, RegionConfig, TrackConfig};
-pub use mapdelta_config::ConfigFileError;
+use mapdelta_config::ConfigFileError;
 use mapdelta_config::InvalidKey;
 use mapdelta_detect::{DetectError, FrameConfig};
 use mapdelta_mav::IngestConfig;
@@ -118,6 +121,16 @@ pub struct PipelineConfig {
     pub change: ChangeSection,
     /// Classification and the map-update decision.
     pub classify: crate::labels::ClassifySection,
+    /// The onboard service (`mapdelta run`): map, rig, vehicle, folders, shutdown.
+    pub service: ServiceSection,
+    /// The live MAVLink link.
+    pub mavlink: MavlinkSection,
+    /// The live frame source.
+    pub camera: CameraSection,
+    /// Extra outputs.
+    pub output: OutputSection,
+    /// The on-disk journal.
+    pub journal: JournalSection,
 }
 
 impl Default for PipelineConfig {
@@ -129,6 +142,11 @@ impl Default for PipelineConfig {
             detect: FrameConfig::default(),
             change: ChangeSection::default(),
             classify: crate::labels::ClassifySection::default(),
+            service: ServiceSection::default(),
+            mavlink: MavlinkSection::default(),
+            camera: CameraSection::default(),
+            output: OutputSection::default(),
+            journal: JournalSection::default(),
         }
     }
 }
@@ -180,9 +198,20 @@ fn change_key(prefix: &str, e: &ChangeError) -> InvalidKey {
 }
 
 impl PipelineConfig {
-    /// Reads, parses and validates a config file.
+    /// Reads, parses and validates a config file, with the environment's
+    /// `MAPDELTA_<SECTION>__<KEY>` overrides applied ([`mapdelta_config::env_overrides`]).
     pub fn from_file(path: &Path) -> Result<Self, ConfigFileError> {
-        mapdelta_config::load(path, |cfg: Self| cfg.validate().map(|()| cfg))
+        let text = mapdelta_config::read(path)?;
+        Self::from_toml_str_with_env(&text, path, std::env::vars())
+    }
+
+    /// [`PipelineConfig::from_toml_str`] with overrides from `vars`.
+    pub fn from_toml_str_with_env(
+        text: &str,
+        path: &Path,
+        vars: impl IntoIterator<Item = (String, String)>,
+    ) -> Result<Self, ConfigFileError> {
+        mapdelta_config::parse_with_env(text, path, vars, |cfg: Self| cfg.validate().map(|()| cfg))
     }
 
     /// Parses and validates TOML text; `path` names it in errors.
@@ -224,6 +253,7 @@ impl PipelineConfig {
                 format!("{} is more than 64", p.compute_workers),
             ));
         }
+        crate::service_config::validate(&self.service, &self.mavlink, &self.camera, &self.journal)?;
         self.ingest
             .validate()
             .map_err(|e| InvalidKey::new("ingest", e.to_string()))?;

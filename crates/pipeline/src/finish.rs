@@ -63,6 +63,14 @@ impl<D: AsRef<[u8]>> Finisher<D> {
         complete.map(|f| self.label_and_annotate(f))
     }
 
+    /// The frame waiting in the multi-view window for a later neighbour, finished against its
+    /// earlier ones only: when no frame has come for so long that none would be a neighbour
+    /// (a live flight that paused or ended). The window goes on with the next frame.
+    pub fn release(&mut self) -> Option<FrameWithImage> {
+        let held = self.window.flush(&self.det)?;
+        Some(self.label_and_annotate(held))
+    }
+
     /// End of stream: the frame still waiting in the multi-view window, carrying every
     /// change track's final estimate.
     pub fn flush(&mut self) -> Option<FrameWithImage> {

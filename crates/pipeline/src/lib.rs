@@ -30,6 +30,7 @@ pub mod labels;
 pub mod mailbox;
 pub mod multiview;
 pub mod runner;
+pub mod service_config;
 pub mod sink;
 pub mod source;
 pub mod stages;

@@ -174,6 +174,11 @@ impl Telemetry {
         self.lock().stats()
     }
 
+    /// Progress of the stream (messages ingested, finished); a receiver sees every change.
+    pub fn progress(&self) -> watch::Receiver<TelemetryProgress> {
+        self.progress.subscribe()
+    }
+
     fn ready_for(&self, seq: u32, time: FrameTime, rig: &RigConfig) -> bool {
         let s = self.lock();
         let trigger = match time {
@@ -217,6 +222,12 @@ impl Telemetry {
             FrameTime::Stamped(t) => s.pair_frame(seq, t, rig),
             FrameTime::Trigger => s.pair_trigger(seq, rig),
         }
+    }
+}
+
+impl mapdelta_mav::live::MessageSink for Telemetry {
+    fn message(&self, m: &StampedMessage) {
+        self.ingest(m);
     }
 }
 
@@ -287,7 +298,8 @@ struct ComputeOut {
 }
 
 /// What reaches the sink stage for one frame.
-type SinkItem = (tracing::Span, Result<FrameWithImage, FrameDrop>);
+/// What reaches the sink stage for one frame: its sequence number, span and outcome.
+type SinkItem = (u32, tracing::Span, Result<FrameWithImage, FrameDrop>);
 
 /// Runs the stages from `frames` to `sink` until the frame channel closes and every frame is
 /// accounted for: pair -> mailbox -> compute workers (in parallel) -> multi-view, classify,
@@ -330,6 +342,7 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
         parts.rig.clone(),
         max_wait,
         mailbox.clone(),
+        result_tx.clone(),
         stats.clone(),
     );
     let pair_task = tokio::spawn(pair);
@@ -341,7 +354,8 @@ pub async fn run_pipeline<D: AsRef<[u8]> + Send + Sync + 'static>(
         })
         .collect();
     drop(computed_tx);
-    let finish_task = tokio::spawn(finish_stage(finisher, computed_rx, pool, result_tx));
+    let hold = Duration::from_micros(parts.cfg.change.max_neighbour_gap_us);
+    let finish_task = tokio::spawn(finish_stage(finisher, computed_rx, pool, result_tx, hold));
     let sunk = sink_stage(result_rx, sink, images, &stats).await;
 
     pair_task.await?;
@@ -370,12 +384,15 @@ fn new_workers<D: AsRef<[u8]>>(parts: &PipelineParts<D>) -> Result<Vec<Worker<D>
 
 /// The pair stage: pairs each frame with its pose (or drops it with the reason) and hands it
 /// to the mailbox under the overload policy; closes the mailbox at the end of the stream.
+/// Its drops (no pose, displaced by the overload policy) go to the sink stage through
+/// `drops`, which counts and records them like every other drop.
 async fn pair_stage(
     mut frames: mpsc::Receiver<Incoming>,
     telemetry: Arc<Telemetry>,
     rig: Arc<RigConfig>,
     max_wait: Duration,
     mailbox: Arc<Mailbox<Job>>,
+    drops: mpsc::Sender<SinkItem>,
     stats: Arc<RunStats>,
 ) {
     while let Some(Incoming { frame, span }) = frames.recv().await {
@@ -388,10 +405,8 @@ async fn pair_stage(
         times.add(Stage::Pair, micros(start.elapsed()));
         match paired {
             Err(reject) => {
-                stats.counters.dropped(DropReason::from(&reject));
-                span.in_scope(
-                    || tracing::debug!(reason = reject.reason(), %reject, "frame dropped: no pose"),
-                );
+                let drop = FrameDrop::new(DropReason::from(&reject), reject.to_string());
+                let _ = drops.send((frame.seq, span, Err(drop))).await;
             }
             Ok(paired) => {
                 stats.counters.paired();
@@ -402,28 +417,28 @@ async fn pair_stage(
                     times,
                     enqueued: Instant::now(),
                 };
-                enqueue(&mailbox, job, &stats).await;
+                enqueue(&mailbox, job, &drops).await;
             }
         }
     }
     mailbox.close();
 }
 
-/// Puts a paired frame into the mailbox, counting what the policy displaced.
-async fn enqueue(mailbox: &Mailbox<Job>, job: Job, stats: &RunStats) {
-    match mailbox.put(job).await {
-        PutOutcome::Stored => {}
-        PutOutcome::Displaced(old) => {
-            stats.counters.dropped(DropReason::Overload);
-            old.span.in_scope(|| {
-                tracing::debug!("frame dropped: overload (a newer frame replaced it)")
-            });
-        }
-        PutOutcome::Closed(j) => {
-            stats.counters.dropped(DropReason::Shutdown);
-            drop(j);
-        }
-    }
+/// Puts a paired frame into the mailbox; what the policy displaced goes to the sink stage as
+/// a drop.
+async fn enqueue(mailbox: &Mailbox<Job>, job: Job, drops: &mpsc::Sender<SinkItem>) {
+    let (old, reason, message) = match mailbox.put(job).await {
+        PutOutcome::Stored => return,
+        PutOutcome::Displaced(old) => (old, DropReason::Overload, "a newer frame replaced it"),
+        PutOutcome::Closed(j) => (j, DropReason::Shutdown, "the pipeline is stopping"),
+    };
+    let _ = drops
+        .send((
+            old.frame.seq,
+            old.span,
+            Err(FrameDrop::new(reason, message)),
+        ))
+        .await;
 }
 
 /// A compute worker's task: takes jobs from the mailbox and runs them on the pool with the
@@ -471,16 +486,44 @@ async fn compute_stage<D: AsRef<[u8]> + Send + Sync + 'static>(
 }
 
 /// The ordered stage: puts the workers' outputs back in take order, then multi-view test,
-/// classify and annotate ([`Finisher`], on the pool); drops pass through to the sink.
+/// classify and annotate ([`Finisher`], on the pool); drops pass through to the sink. When no
+/// output comes for `hold` (the multi-view neighbour gap), the frame waiting for a later
+/// neighbour is finished without one: a live stream that pauses or ends does not keep its
+/// last frame back.
 async fn finish_stage<D: AsRef<[u8]> + Send + Sync + 'static>(
     finisher: Finisher<D>,
     mut rx: mpsc::Receiver<ComputeOut>,
     pool: Arc<ComputePool>,
     tx: mpsc::Sender<SinkItem>,
+    hold: Duration,
 ) -> Result<(), PipelineError> {
     let mut order = Reorder::default();
     let mut finisher = Some(finisher);
-    while let Some(out) = rx.recv().await {
+    loop {
+        let out = match tokio::time::timeout(hold, rx.recv()).await {
+            Ok(Some(out)) => out,
+            Ok(None) => break,
+            Err(_idle) => {
+                let Some(f) = finisher else { break };
+                let (f, released) = pool
+                    .run_with(f, Finisher::release)
+                    .await
+                    .ok_or(PipelineError::Panicked { seq: 0 })?;
+                finisher = Some(f);
+                if let Some(frame) = released {
+                    let seq = frame.result.seq;
+                    tracing::debug!(
+                        seq,
+                        "no later frame within the neighbour gap: finished without one"
+                    );
+                    let span = tracing::info_span!("frame", seq);
+                    if tx.send((seq, span, Ok(frame))).await.is_err() {
+                        finisher = None;
+                    }
+                }
+                continue;
+            }
+        };
         order.insert(out.number, out);
         while let Some(out) = order.pop_next() {
             finisher = finish_one(finisher, out, &pool, &tx).await?;
@@ -496,7 +539,7 @@ async fn finish_stage<D: AsRef<[u8]> + Send + Sync + 'static>(
     };
     if let Some((_, Some(last))) = pool.run_with(finisher, Finisher::flush).await {
         let span = tracing::info_span!("frame", seq = last.result.seq);
-        let _ = tx.send((span, Ok(last))).await;
+        let _ = tx.send((last.result.seq, span, Ok(last))).await;
     }
     Ok(())
 }
@@ -518,7 +561,7 @@ async fn finish_one<D: AsRef<[u8]> + Send + Sync + 'static>(
     let computed = match outcome {
         None => return Ok(Some(finisher)),
         Some(Err(dropped)) => {
-            let sent = tx.send((span, Err(dropped))).await;
+            let sent = tx.send((seq, span, Err(dropped))).await;
             return Ok(sent.is_ok().then_some(finisher));
         }
         Some(Ok(c)) => c,
@@ -537,7 +580,7 @@ async fn finish_one<D: AsRef<[u8]> + Send + Sync + 'static>(
     } else {
         tracing::info_span!("frame", seq = frame.result.seq)
     };
-    let sent = tx.send((span, Ok(frame))).await;
+    let sent = tx.send((frame.result.seq, span, Ok(frame))).await;
     Ok(sent.is_ok().then_some(finisher))
 }
 
@@ -550,7 +593,7 @@ async fn sink_stage(
     stats: &RunStats,
 ) -> Result<(), PipelineError> {
     let mut sink_result = Ok(());
-    while let Some((span, r)) = rx.recv().await {
+    while let Some((seq, span, r)) = rx.recv().await {
         match r {
             Ok(frame) => {
                 let res = write_image(&mut images, frame).await;
@@ -570,6 +613,9 @@ async fn sink_stage(
                 });
             }
             Err(d) => {
+                if sink_result.is_ok() {
+                    sink_result = sink.dropped(seq, &d);
+                }
                 stats.counters.dropped(d.reason);
                 span.in_scope(|| tracing::debug!(reason = d.reason.as_str(), message = %d.message, "frame dropped"));
             }

@@ -305,6 +305,12 @@ pub enum SinkError {
 pub trait DetectionSink: Send {
     /// One processed frame (with zero or more regions).
     fn frame(&mut self, result: &FrameResult) -> Result<(), SinkError>;
+    /// A frame that entered the pipeline and was dropped, with the reason (the service
+    /// journals every frame's outcome; the default ignores drops).
+    fn dropped(&mut self, seq: u32, drop: &crate::stages::FrameDrop) -> Result<(), SinkError> {
+        let _ = (seq, drop);
+        Ok(())
+    }
     /// End of stream: flush.
     fn finish(&mut self) -> Result<(), SinkError>;
 }

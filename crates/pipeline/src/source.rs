@@ -291,7 +291,8 @@ pub fn seq_from_filename(path: &Path) -> Option<u32> {
     stem.get(start..end)?.parse().ok()
 }
 
-fn is_image_name(path: &Path) -> bool {
+/// Whether `path` names a JPEG or PNG file (by extension, any case).
+pub fn is_image_name(path: &Path) -> bool {
     path.extension()
         .and_then(|e| e.to_str())
         .map(|e| e.to_ascii_lowercase())

@@ -53,6 +53,29 @@ pub fn shared(rel: &str) -> Option<PathBuf> {
     None
 }
 
+/// Whether the Python test peers (`pymavlink`, `pymap3d`, `numpy`; installed by `.ci/run`
+/// from `scripts/ci/requirements.txt`) can run. When they cannot: panics saying why if
+/// [`required`], else prints the skip to stderr and returns `false`.
+pub fn python_peers() -> bool {
+    let out = std::process::Command::new("python3")
+        .args(["-c", "import pymavlink, pymap3d, numpy"])
+        .output();
+    let why = match out {
+        Ok(o) if o.status.success() => return true,
+        Ok(o) => format!(
+            "needs the Python test peers: `import pymavlink, pymap3d, numpy` failed ({}); \
+             install them with `pip install -r scripts/ci/requirements.txt`",
+            String::from_utf8_lossy(&o.stderr).trim()
+        ),
+        Err(e) => format!("needs python3 for the Python test peers: {e}"),
+    };
+    if required() {
+        panic!("{why}; {REQUIRE_ENV} is set, so a missing peer fails");
+    }
+    eprintln!("SKIPPED: {why}");
+    false
+}
+
 /// `let dir = require_shared!("fixtures/chimney");`: the path, or return from the calling
 /// test (after [`shared`] has said why, or panicked when the data is required).
 #[macro_export]

@@ -1,0 +1,260 @@
+//! `mapdelta run` end to end with real parts: the PX4 telemetry of a recorded flight streamed
+//! over UDP in real time by a pymavlink peer, its frames copied into the watched camera folder
+//! at their trigger times, the journal and the JSON-lines output read back, systemd's notify
+//! protocol received on a real datagram socket.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::os::unix::net::UnixDatagram;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Stdio};
+use std::time::{Duration, Instant};
+
+use common::{bin, build_site_map, free_udp_port, json_lines, kill, root};
+
+struct Live {
+    child: Child,
+    stderr: PathBuf,
+    jsonl: PathBuf,
+    journal: PathBuf,
+    camera: PathBuf,
+    port: u16,
+}
+
+/// Starts `mapdelta run` with the shipped config and the site's map and rig, everything else
+/// in `dir`, set through MAPDELTA_<SECTION>__<KEY> overrides.
+fn start_service(fx: &Path, map: &Path, dir: &Path, notify: Option<&Path>) -> Live {
+    let camera = dir.join("camera");
+    std::fs::create_dir_all(&camera).expect("mkdir");
+    let state = dir.join("state");
+    let jsonl = dir.join("run.jsonl");
+    let stderr = dir.join("service.log");
+    let port = free_udp_port();
+    let mut cmd = bin();
+    cmd.arg("run")
+        .arg("--config")
+        .arg(root().join("config/mapdelta.toml"))
+        .env("MAPDELTA_SERVICE__MAP", map)
+        .env("MAPDELTA_SERVICE__RIG", fx.join("rig.toml"))
+        .env("MAPDELTA_SERVICE__STATE_DIR", &state)
+        .env(
+            "MAPDELTA_CAMERA__SOURCE",
+            format!("dir:{}", camera.display()),
+        )
+        .env("MAPDELTA_MAVLINK__URL", format!("udpin:127.0.0.1:{port}"))
+        .env("MAPDELTA_OUTPUT__JSONL", &jsonl)
+        .env("RUST_LOG", "info")
+        .stdout(Stdio::null())
+        .stderr(std::fs::File::create(&stderr).expect("log file"));
+    if let Some(sock) = notify {
+        cmd.env("NOTIFY_SOCKET", sock);
+    }
+    let child = cmd.spawn().expect("spawn mapdelta run");
+    let live = Live {
+        child,
+        stderr,
+        jsonl,
+        journal: state.join("journal"),
+        camera,
+        port,
+    };
+    wait_for(
+        &live,
+        "watching the camera folder",
+        Duration::from_secs(120),
+    );
+    live
+}
+
+fn log(live: &Live) -> String {
+    std::fs::read_to_string(&live.stderr).unwrap_or_default()
+}
+
+fn wait_for(live: &Live, line: &str, limit: Duration) {
+    let start = Instant::now();
+    while !log(live).contains(line) {
+        assert!(
+            start.elapsed() < limit,
+            "no {line:?} within {limit:?}:\n{}",
+            log(live)
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
+}
+
+fn frame_outcomes(path: &Path) -> Vec<serde_json::Value> {
+    json_lines(path)
+        .into_iter()
+        .filter(|v| v["type"] == "frame")
+        .collect()
+}
+
+/// Detection boxes by frame.
+fn boxes(records: &[serde_json::Value]) -> BTreeMap<u64, Vec<[f64; 4]>> {
+    let mut out: BTreeMap<u64, Vec<[f64; 4]>> = BTreeMap::new();
+    for r in records.iter().filter(|r| r["type"] == "detection") {
+        let b: Vec<f64> = r["bbox"]
+            .as_array()
+            .expect("bbox")
+            .iter()
+            .map(|v| v.as_f64().expect("number"))
+            .collect();
+        out.entry(r["frame"].as_u64().expect("frame"))
+            .or_default()
+            .push([b[0], b[1], b[2], b[3]]);
+    }
+    out
+}
+
+fn iou(a: &[f64; 4], b: &[f64; 4]) -> f64 {
+    let w = (a[2].min(b[2]) - a[0].max(b[0])).max(0.0);
+    let h = (a[3].min(b[3]) - a[1].max(b[1])).max(0.0);
+    let inter = w * h;
+    let area = |r: &[f64; 4]| (r[2] - r[0]) * (r[3] - r[1]);
+    inter / (area(a) + area(b) - inter)
+}
+
+#[test]
+fn the_service_finds_on_a_live_flight_what_replay_finds_in_its_recording() {
+    let fx = mapdelta_testdata::require_shared!("fixtures/chimney");
+    if !mapdelta_testdata::python_peers() {
+        return;
+    }
+    let t = tempfile::tempdir().expect("tempdir");
+    let map = build_site_map(&fx, t.path());
+    let flight = fx.join("flights/change");
+
+    let reference = t.path().join("replay.jsonl");
+    let o = bin()
+        .arg("replay")
+        .arg("--map")
+        .arg(&map)
+        .arg("--flight")
+        .arg(&flight)
+        .arg("--rig")
+        .arg(fx.join("rig.toml"))
+        .arg("--config")
+        .arg(root().join("config/mapdelta.toml"))
+        .arg("--out")
+        .arg(&reference)
+        .arg("--speed")
+        .arg("max")
+        .output()
+        .expect("replay");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+
+    let sock_path = t.path().join("notify.sock");
+    let sock = UnixDatagram::bind(&sock_path).expect("notify socket");
+    sock.set_read_timeout(Some(Duration::from_millis(200)))
+        .expect("timeout");
+    let notices = std::thread::Builder::new()
+        .name("notify-socket".into())
+        .spawn(move || {
+            let mut got = Vec::new();
+            let mut buf = [0u8; 4096];
+            let start = Instant::now();
+            while start.elapsed() < Duration::from_secs(240) {
+                if let Ok(n) = sock.recv(&mut buf) {
+                    let msg = String::from_utf8_lossy(&buf[..n]).into_owned();
+                    let stop = msg.contains("STOPPING=1");
+                    got.push(msg);
+                    if stop {
+                        break;
+                    }
+                }
+            }
+            got
+        })
+        .expect("spawn the notify thread");
+
+    let started = Instant::now();
+    let mut live = start_service(&fx, &map, t.path(), Some(&sock_path));
+    let player = std::process::Command::new("python3")
+        .arg(root().join("scripts/peers/mav_tlog_player.py"))
+        .arg("--flight")
+        .arg(&flight)
+        .arg("--target")
+        .arg(format!("127.0.0.1:{}", live.port))
+        .arg("--camera-dir")
+        .arg(&live.camera)
+        .output()
+        .expect("run the player");
+    assert!(
+        player.status.success(),
+        "{}",
+        String::from_utf8_lossy(&player.stderr)
+    );
+    println!("player: {}", String::from_utf8_lossy(&player.stdout).trim());
+
+    // Every frame's outcome reaches the journal (and the JSON lines after it).
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while frame_outcomes(&live.jsonl).len() < 12 {
+        assert!(
+            Instant::now() < deadline,
+            "{} of 12 frame outcomes:\n{}",
+            frame_outcomes(&live.jsonl).len(),
+            log(&live)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let latency_s = started.elapsed().as_secs_f64();
+    kill("TERM", live.child.id());
+    let status = live.child.wait().expect("wait");
+    assert_eq!(status.code(), Some(0), "{}", log(&live));
+    let log_text = log(&live);
+    for line in [
+        "map opened and verified",
+        "journal opened",
+        "MAVLink link open",
+        "ready:",
+        "stop requested",
+        "exited cleanly",
+    ] {
+        assert!(
+            log_text.contains(line),
+            "no {line:?} in the log:\n{log_text}"
+        );
+    }
+    println!("flight streamed and every frame journaled {latency_s:.1} s after the start");
+
+    let outcomes = frame_outcomes(&live.jsonl);
+    let processed = outcomes
+        .iter()
+        .filter(|o| o["outcome"] == "processed")
+        .count();
+    assert_eq!(processed, 12, "every frame processed: {outcomes:?}");
+
+    // The same detections as the replay of the recording.
+    let run_records = json_lines(&live.jsonl);
+    let (want, got) = (boxes(&json_lines(&reference)), boxes(&run_records));
+    assert!(!want.is_empty(), "the change flight has detections");
+    assert_eq!(
+        want.keys().collect::<Vec<_>>(),
+        got.keys().collect::<Vec<_>>(),
+        "frames with detections"
+    );
+    for (frame, w) in &want {
+        let g = &got[frame];
+        assert_eq!(w.len(), g.len(), "frame {frame}: {w:?} vs {g:?}");
+        for b in w {
+            let best = g.iter().map(|c| iou(b, c)).fold(0.0, f64::max);
+            assert!(best >= 0.9, "frame {frame}: {b:?} vs {g:?}");
+        }
+    }
+
+    // The journal holds every line of the JSON-lines output, in order, numbered from 0.
+    let journal = mapdelta_journal::read_records(&live.journal, 0).expect("journal");
+    let journaled: Vec<serde_json::Value> = journal
+        .iter()
+        .map(|r| serde_json::from_slice(&r.payload).expect("json record"))
+        .collect();
+    assert_eq!(journaled, run_records);
+    assert!(journal.iter().enumerate().all(|(i, r)| r.seq == i as u64));
+
+    let notices = notices.join().expect("notify thread");
+    let all = notices.join("");
+    assert!(all.contains("READY=1"), "{notices:?}");
+    assert!(all.contains("STATUS="), "{notices:?}");
+    assert!(all.contains("STOPPING=1"), "{notices:?}");
+}
