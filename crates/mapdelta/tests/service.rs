@@ -13,6 +13,14 @@ use std::time::{Duration, Instant};
 
 use common::{bin, build_site_map, free_udp_port, json_lines, kill, root};
 
+/// The real-time tests run one at a time: two flights streamed at once on a 2-core machine
+/// would make each other drop frames for overload.
+static REAL_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    REAL_TIME.lock().unwrap_or_else(|p| p.into_inner())
+}
+
 struct Live {
     child: Child,
     stderr: PathBuf,
@@ -24,7 +32,13 @@ struct Live {
 
 /// Starts `mapdelta run` with the shipped config and the site's map and rig, everything else
 /// in `dir`, set through MAPDELTA_<SECTION>__<KEY> overrides.
-fn start_service(fx: &Path, map: &Path, dir: &Path, notify: Option<&Path>) -> Live {
+fn start_service(
+    fx: &Path,
+    map: &Path,
+    dir: &Path,
+    notify: Option<&Path>,
+    env: &[(&str, &str)],
+) -> Live {
     let camera = dir.join("camera");
     std::fs::create_dir_all(&camera).expect("mkdir");
     let state = dir.join("state");
@@ -50,6 +64,7 @@ fn start_service(fx: &Path, map: &Path, dir: &Path, notify: Option<&Path>) -> Li
     if let Some(sock) = notify {
         cmd.env("NOTIFY_SOCKET", sock);
     }
+    cmd.envs(env.iter().copied());
     let child = cmd.spawn().expect("spawn mapdelta run");
     let live = Live {
         child,
@@ -115,8 +130,147 @@ fn iou(a: &[f64; 4], b: &[f64; 4]) -> f64 {
     inter / (area(a) + area(b) - inter)
 }
 
+/// Receives systemd notifications on a datagram socket at `path` (until STOPPING=1 or four
+/// minutes), with their arrival times.
+fn collect_notices(path: &Path) -> std::thread::JoinHandle<Vec<(Instant, String)>> {
+    let sock = UnixDatagram::bind(path).expect("notify socket");
+    sock.set_read_timeout(Some(Duration::from_millis(200)))
+        .expect("timeout");
+    std::thread::Builder::new()
+        .name("notify-socket".into())
+        .spawn(move || {
+            let mut got = Vec::new();
+            let mut buf = [0u8; 4096];
+            let start = Instant::now();
+            while start.elapsed() < Duration::from_secs(240) {
+                if let Ok(n) = sock.recv(&mut buf) {
+                    let msg = String::from_utf8_lossy(&buf[..n]).into_owned();
+                    let stop = msg.contains("STOPPING=1");
+                    got.push((Instant::now(), msg));
+                    if stop {
+                        break;
+                    }
+                }
+            }
+            got
+        })
+        .expect("spawn the notify thread")
+}
+
+fn play(flight: &Path, live: &Live, extra: &[&str]) {
+    let player = std::process::Command::new("python3")
+        .arg(root().join("scripts/peers/mav_tlog_player.py"))
+        .arg("--flight")
+        .arg(flight)
+        .arg("--target")
+        .arg(format!("127.0.0.1:{}", live.port))
+        .arg("--camera-dir")
+        .arg(&live.camera)
+        .args(extra)
+        .output()
+        .expect("run the player");
+    assert!(
+        player.status.success(),
+        "{}",
+        String::from_utf8_lossy(&player.stderr)
+    );
+    println!("player: {}", String::from_utf8_lossy(&player.stdout).trim());
+}
+
+fn wait_for_outcomes(live: &Live, n: usize) {
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while frame_outcomes(&live.jsonl).len() < n {
+        assert!(
+            Instant::now() < deadline,
+            "{} of {n} frame outcomes:\n{}",
+            frame_outcomes(&live.jsonl).len(),
+            log(live)
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+#[test]
+fn a_ten_second_link_loss_drops_frames_by_reason_and_the_service_goes_on() {
+    let _serial = one_at_a_time();
+    let fx = mapdelta_testdata::require_shared!("fixtures/chimney");
+    if !mapdelta_testdata::python_peers() {
+        return;
+    }
+    let t = tempfile::tempdir().expect("tempdir");
+    let map = build_site_map(&fx, t.path());
+    let sock_path = t.path().join("notify.sock");
+    let notices = collect_notices(&sock_path);
+    // A watchdog of 1.5 s: fed every 0.5 s while healthy.
+    let mut live = start_service(
+        &fx,
+        &map,
+        t.path(),
+        Some(&sock_path),
+        &[("WATCHDOG_USEC", "1500000")],
+    );
+    let played = Instant::now();
+    play(
+        &fx.join("flights/change"),
+        &live,
+        &["--pause-at", "8", "--pause-for", "10"],
+    );
+    wait_for_outcomes(&live, 12);
+    kill("TERM", live.child.id());
+    let status = live.child.wait().expect("wait");
+    assert_eq!(status.code(), Some(0), "{}", log(&live));
+
+    let outcomes = frame_outcomes(&live.jsonl);
+    let dropped: Vec<&serde_json::Value> = outcomes
+        .iter()
+        .filter(|o| o["outcome"] == "dropped")
+        .collect();
+    let processed: Vec<u64> = outcomes
+        .iter()
+        .filter(|o| o["outcome"] == "processed")
+        .filter_map(|o| o["frame"].as_u64())
+        .collect();
+    println!("dropped {dropped:?}\nprocessed {processed:?}");
+    assert!(
+        dropped.len() >= 3,
+        "frames in the 10 s gap are dropped: {outcomes:?}"
+    );
+    for d in &dropped {
+        let reason = d["reason"].as_str().unwrap_or_default();
+        assert!(
+            [
+                "no_pose",
+                "gap",
+                "too_far_extrapolation",
+                "trigger_not_seen",
+                "no_fix_info",
+                "no_clock"
+            ]
+            .contains(&reason),
+            "a pose reason: {d}"
+        );
+    }
+    assert!(
+        processed.iter().any(|&f| f >= 9),
+        "frames after the link came back are processed: {processed:?}"
+    );
+    // The watchdog was fed all along, through the silent 10 s too.
+    let notices = notices.join().expect("notify thread");
+    let fed: Vec<f64> = notices
+        .iter()
+        .filter(|(_, m)| m.contains("WATCHDOG=1"))
+        .map(|(at, _)| at.saturating_duration_since(played).as_secs_f64())
+        .collect();
+    let in_gap = fed.iter().filter(|&&s| (9.0..17.0).contains(&s)).count();
+    assert!(
+        in_gap >= 10,
+        "watchdog fed {in_gap} times in the gap: {fed:?}"
+    );
+}
+
 #[test]
 fn the_service_finds_on_a_live_flight_what_replay_finds_in_its_recording() {
+    let _serial = one_at_a_time();
     let fx = mapdelta_testdata::require_shared!("fixtures/chimney");
     if !mapdelta_testdata::python_peers() {
         return;
@@ -145,59 +299,11 @@ fn the_service_finds_on_a_live_flight_what_replay_finds_in_its_recording() {
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
 
     let sock_path = t.path().join("notify.sock");
-    let sock = UnixDatagram::bind(&sock_path).expect("notify socket");
-    sock.set_read_timeout(Some(Duration::from_millis(200)))
-        .expect("timeout");
-    let notices = std::thread::Builder::new()
-        .name("notify-socket".into())
-        .spawn(move || {
-            let mut got = Vec::new();
-            let mut buf = [0u8; 4096];
-            let start = Instant::now();
-            while start.elapsed() < Duration::from_secs(240) {
-                if let Ok(n) = sock.recv(&mut buf) {
-                    let msg = String::from_utf8_lossy(&buf[..n]).into_owned();
-                    let stop = msg.contains("STOPPING=1");
-                    got.push(msg);
-                    if stop {
-                        break;
-                    }
-                }
-            }
-            got
-        })
-        .expect("spawn the notify thread");
-
+    let notices = collect_notices(&sock_path);
     let started = Instant::now();
-    let mut live = start_service(&fx, &map, t.path(), Some(&sock_path));
-    let player = std::process::Command::new("python3")
-        .arg(root().join("scripts/peers/mav_tlog_player.py"))
-        .arg("--flight")
-        .arg(&flight)
-        .arg("--target")
-        .arg(format!("127.0.0.1:{}", live.port))
-        .arg("--camera-dir")
-        .arg(&live.camera)
-        .output()
-        .expect("run the player");
-    assert!(
-        player.status.success(),
-        "{}",
-        String::from_utf8_lossy(&player.stderr)
-    );
-    println!("player: {}", String::from_utf8_lossy(&player.stdout).trim());
-
-    // Every frame's outcome reaches the journal (and the JSON lines after it).
-    let deadline = Instant::now() + Duration::from_secs(120);
-    while frame_outcomes(&live.jsonl).len() < 12 {
-        assert!(
-            Instant::now() < deadline,
-            "{} of 12 frame outcomes:\n{}",
-            frame_outcomes(&live.jsonl).len(),
-            log(&live)
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
+    let mut live = start_service(&fx, &map, t.path(), Some(&sock_path), &[]);
+    play(&flight, &live, &[]);
+    wait_for_outcomes(&live, 12);
     let latency_s = started.elapsed().as_secs_f64();
     kill("TERM", live.child.id());
     let status = live.child.wait().expect("wait");
@@ -252,9 +358,137 @@ fn the_service_finds_on_a_live_flight_what_replay_finds_in_its_recording() {
     assert_eq!(journaled, run_records);
     assert!(journal.iter().enumerate().all(|(i, r)| r.seq == i as u64));
 
-    let notices = notices.join().expect("notify thread");
+    let notices: Vec<String> = notices
+        .join()
+        .expect("notify thread")
+        .into_iter()
+        .map(|(_, m)| m)
+        .collect();
     let all = notices.join("");
     assert!(all.contains("READY=1"), "{notices:?}");
     assert!(all.contains("STATUS="), "{notices:?}");
     assert!(all.contains("STOPPING=1"), "{notices:?}");
+}
+
+/// The bundled small map (`tests/fixtures/colmap/chimney-small`), built once per test.
+fn small_map(dir: &Path) -> PathBuf {
+    let out = dir.join("small.mdm");
+    let o = bin()
+        .args(["map", "build", "--colmap"])
+        .arg(root().join("tests/fixtures/colmap/chimney-small/sparse"))
+        .args(["--origin", "30.2862,-97.7365,180.0", "--out"])
+        .arg(&out)
+        .output()
+        .expect("map build");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    out
+}
+
+#[test]
+fn kill_9_at_random_points_loses_no_acknowledged_record() {
+    let t = tempfile::tempdir().expect("tempdir");
+    let map = small_map(t.path());
+    let state = t.path().join("state");
+    let camera = t.path().join("camera");
+    std::fs::create_dir_all(&camera).expect("mkdir");
+    let journal = state.join("journal");
+    let jsonl = t.path().join("run.jsonl");
+    let mut rng = 0x2545_F491_4F6C_DD1Du64;
+    let mut next_frame = 0u32;
+    let trials = 20;
+    let started = Instant::now();
+    for trial in 0..trials {
+        let log_path = t.path().join(format!("trial{trial}.log"));
+        let mut child = bin()
+            .arg("run")
+            .arg("--config")
+            .arg(root().join("config/mapdelta.toml"))
+            .env("MAPDELTA_SERVICE__MAP", &map)
+            .env("MAPDELTA_SERVICE__RIG", root().join("config/rig.toml"))
+            .env("MAPDELTA_SERVICE__STATE_DIR", &state)
+            .env(
+                "MAPDELTA_CAMERA__SOURCE",
+                format!("dir:{}", camera.display()),
+            )
+            .env(
+                "MAPDELTA_MAVLINK__URL",
+                format!("udpin:127.0.0.1:{}", free_udp_port()),
+            )
+            .env("MAPDELTA_OUTPUT__JSONL", &jsonl)
+            .env("MAPDELTA_CLASSIFY__ENABLED", "false")
+            .env("MAPDELTA_PIPELINE__MAX_PAIR_WAIT_MS", "5")
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::null())
+            .stderr(std::fs::File::create(&log_path).expect("log"))
+            .spawn()
+            .expect("spawn");
+        let ready = Instant::now();
+        while !std::fs::read_to_string(&log_path)
+            .unwrap_or_default()
+            .contains("watching the camera folder")
+        {
+            assert!(
+                ready.elapsed() < Duration::from_secs(60),
+                "trial {trial}: no start"
+            );
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        // Frames keep arriving (no telemetry: each is journaled as dropped) until the kill,
+        // which lands 50..450 ms in.
+        rng ^= rng << 13;
+        rng ^= rng >> 7;
+        rng ^= rng << 17;
+        let kill_at = Instant::now() + Duration::from_millis(50 + rng % 400);
+        while Instant::now() < kill_at {
+            std::fs::write(camera.join(format!("{next_frame:05}.jpg")), b"not decoded")
+                .expect("frame");
+            next_frame += 1;
+            std::thread::sleep(Duration::from_millis(7));
+        }
+        kill("KILL", child.id());
+        let _ = child.wait();
+
+        let records = mapdelta_journal::read_records(&journal, 0).expect("journal");
+        for (i, r) in records.iter().enumerate() {
+            assert_eq!(
+                r.seq, i as u64,
+                "trial {trial}: numbered without gap or repeat"
+            );
+            serde_json::from_slice::<serde_json::Value>(&r.payload)
+                .unwrap_or_else(|e| panic!("trial {trial}: record {i} is not whole: {e}"));
+        }
+        // A line in the JSON-lines output was written after its journal append returned: each
+        // is acknowledged, so each must be in the journal.
+        let acknowledged = json_lines(&jsonl);
+        let journaled: Vec<serde_json::Value> = records
+            .iter()
+            .map(|r| serde_json::from_slice(&r.payload).expect("json"))
+            .collect();
+        assert!(
+            acknowledged.len() <= journaled.len()
+                && acknowledged.iter().zip(&journaled).all(|(a, j)| a == j),
+            "trial {trial}: {} acknowledged, {} journaled",
+            acknowledged.len(),
+            journaled.len()
+        );
+        let log = std::fs::read_to_string(&log_path).unwrap_or_default();
+        assert!(!log.contains("panicked"), "trial {trial}:\n{log}");
+        assert!(
+            started.elapsed() < Duration::from_secs(240),
+            "the trials take too long"
+        );
+    }
+    let records = mapdelta_journal::read_records(&journal, 0).expect("journal");
+    let dropped = records
+        .iter()
+        .filter(|r| {
+            serde_json::from_slice::<serde_json::Value>(&r.payload)
+                .is_ok_and(|v| v["outcome"] == "dropped")
+        })
+        .count();
+    println!(
+        "{trials} kill -9 trials: {} records journaled ({dropped} frame outcomes), {next_frame} frames written",
+        records.len()
+    );
+    assert!(dropped > trials, "the service journaled frames: {dropped}");
 }
