@@ -143,6 +143,17 @@ impl Map<Mmap> {
     }
 }
 
+impl Map<Mmap> {
+    /// [`Map::open`], then [`Map::verify`]: what a consumer runs before it trusts a map (the
+    /// service and `replay` before their first frame). Returns the time the verification took.
+    pub fn open_verified(path: &Path) -> Result<(Self, std::time::Duration), MapError> {
+        let map = Self::open(path)?;
+        let start = std::time::Instant::now();
+        map.verify()?;
+        Ok((map, start.elapsed()))
+    }
+}
+
 fn truncated(what: &str, from: u64, to: u64, len: u64) -> MapError {
     MapError::Truncated {
         what: what.to_string(),

@@ -166,16 +166,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 /// Opens the map and verifies it whole (checksums, index, visibility, at least one point)
 /// before any frame: a damaged map would give wrong detections without a word.
 fn open_verified_map(path: &Path) -> anyhow::Result<Map> {
-    let map = Map::open(path).with_context(|| format!("opening the map {}", path.display()))?;
-    let start = std::time::Instant::now();
-    map.verify()
-        .with_context(|| format!("verifying the map {}", path.display()))?;
-    tracing::info!(
-        map = %path.display(),
-        points = map.len(),
-        verify_ms = start.elapsed().as_secs_f64() * 1e3,
-        "map opened and verified"
-    );
+    let (map, took) = Map::open_verified(path)
+        .with_context(|| format!("opening and verifying the map {}", path.display()))?;
+    tracing::info!(map = %path.display(), points = map.len(), verify_ms = took.as_secs_f64() * 1e3, "map opened and verified");
     Ok(map)
 }
 

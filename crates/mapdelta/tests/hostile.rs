@@ -8,13 +8,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::time::{Duration, Instant};
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_mapdelta"))
-}
+mod common;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+use common::{bin, build_site_map, kill, root};
 
 fn run(args: &[&std::ffi::OsStr]) -> Output {
     bin().args(args).output().expect("run mapdelta")
@@ -318,32 +314,6 @@ fn printing_into_a_closed_pipe_is_no_crash() {
 
 // --- On a development site (../shared) ---
 
-fn build_site_map(fx: &Path, dir: &Path) -> PathBuf {
-    let origin: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(fx.join("geo_origin.json")).expect("geo_origin.json"),
-    )
-    .expect("json");
-    let origin = format!(
-        "{},{},{}",
-        origin["lat_deg"], origin["lon_deg"], origin["h_ellipsoid_m"]
-    );
-    let map = dir.join("site.mdm");
-    let o = run(&[
-        "map".as_ref(),
-        "build".as_ref(),
-        "--colmap".as_ref(),
-        fx.join("map/sparse").as_os_str(),
-        "--database".as_ref(),
-        fx.join("map/database.db").as_os_str(),
-        "--origin".as_ref(),
-        origin.as_ref(),
-        "--out".as_ref(),
-        map.as_os_str(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    map
-}
-
 fn site_replay(fx: &Path, map: &Path, out: &Path, config: &Path) -> Command {
     let mut c = bin();
     c.arg("replay")
@@ -387,7 +357,7 @@ fn lines_in(path: &Path) -> usize {
 fn the_same_flight_gives_the_same_records_whatever_the_worker_count() {
     let fx = mapdelta_testdata::require_shared!("fixtures/chimney");
     let t = tempfile::tempdir().expect("tempdir");
-    let map = build_site_map(&fx, t.path());
+    let map = build_site_map(&fx, &t.path().join("site.mdm"));
     let base = std::fs::read_to_string(root().join("config/mapdelta.toml")).expect("config");
     let mut records = Vec::new();
     for workers in [1, 2] {
@@ -420,7 +390,7 @@ fn the_same_flight_gives_the_same_records_whatever_the_worker_count() {
 fn an_interrupted_replay_keeps_every_finished_frame() {
     let fx = mapdelta_testdata::require_shared!("fixtures/chimney");
     let t = tempfile::tempdir().expect("tempdir");
-    let map = build_site_map(&fx, t.path());
+    let map = build_site_map(&fx, &t.path().join("site.mdm"));
     let config = root().join("config/mapdelta.toml");
     for signal in ["KILL", "TERM"] {
         let out = t.path().join(format!("{signal}.jsonl"));
@@ -441,12 +411,7 @@ fn an_interrupted_replay_keeps_every_finished_frame() {
             std::thread::sleep(Duration::from_millis(20));
         }
         let seen = lines_in(&partial);
-        let sent = Command::new("sh")
-            .arg("-c")
-            .arg(format!("kill -{signal} {}", child.id()))
-            .status()
-            .expect("kill");
-        assert!(sent.success());
+        kill(signal, child.id());
         let o = child.wait_with_output().expect("wait");
         let e = stderr(&o);
         assert!(!e.contains("panicked"), "{e}");

@@ -11,55 +11,21 @@
 //! `cargo test --release -p mapdelta --test replay`.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use mapdelta_pipeline::eval::{score, score_changes, ChangesScore, GroundTruth, Score};
 use mapdelta_pipeline::sink::read_records;
 
-fn root() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+mod common;
+
+use common::{bin, build_site_map, root};
 
 fn site_dir(site: &str) -> PathBuf {
     mapdelta_testdata::shared_root().join("fixtures").join(site)
 }
 
-fn bin() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_mapdelta"))
-}
-
-/// Builds `site`'s map into `dir` with `mapdelta map build` and its defaults (free space
-/// included), as a user would.
+/// Builds `site`'s map into `dir/<site>.mdm`.
 fn build_map(site: &str, dir: &Path) -> PathBuf {
-    let fx = site_dir(site);
-    let origin: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(fx.join("geo_origin.json")).expect("geo_origin.json"),
-    )
-    .expect("json");
-    let origin = format!(
-        "{},{},{}",
-        origin["lat_deg"].as_f64().expect("lat"),
-        origin["lon_deg"].as_f64().expect("lon"),
-        origin["h_ellipsoid_m"].as_f64().expect("h")
-    );
-    let path = dir.join(format!("{site}.mdm"));
-    let o = bin()
-        .args(["map", "build", "--colmap"])
-        .arg(fx.join("map/sparse"))
-        .arg("--database")
-        .arg(fx.join("map/database.db"))
-        .arg("--origin")
-        .arg(&origin)
-        .arg("--out")
-        .arg(&path)
-        .output()
-        .expect("run mapdelta map build");
-    assert!(
-        o.status.success(),
-        "map build {site} failed:\n{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    path
+    build_site_map(&site_dir(site), &dir.join(format!("{site}.mdm")))
 }
 
 struct Replay {

@@ -190,21 +190,41 @@ fn wait_for_outcomes(live: &Live, n: usize) {
     }
 }
 
-#[test]
-fn a_ten_second_link_loss_drops_frames_by_reason_and_the_service_goes_on() {
-    let _serial = one_at_a_time();
-    let fx = mapdelta_testdata::require_shared!("fixtures/chimney");
+/// What a real-time test needs: its turn, the chimney site, a folder and the site's map; `None`
+/// (after saying why) when `../shared` or the Python peers are missing.
+struct Setup {
+    _serial: std::sync::MutexGuard<'static, ()>,
+    fx: PathBuf,
+    t: tempfile::TempDir,
+    map: PathBuf,
+}
+
+fn live_setup() -> Option<Setup> {
+    let serial = one_at_a_time();
+    let fx = mapdelta_testdata::shared("fixtures/chimney")?;
     if !mapdelta_testdata::python_peers() {
-        return;
+        return None;
     }
     let t = tempfile::tempdir().expect("tempdir");
-    let map = build_site_map(&fx, t.path());
+    let map = build_site_map(&fx, &t.path().join("site.mdm"));
+    Some(Setup {
+        _serial: serial,
+        fx,
+        t,
+        map,
+    })
+}
+
+#[test]
+fn a_ten_second_link_loss_drops_frames_by_reason_and_the_service_goes_on() {
+    let Some(setup) = live_setup() else { return };
+    let (fx, t, map) = (&setup.fx, &setup.t, &setup.map);
     let sock_path = t.path().join("notify.sock");
     let notices = collect_notices(&sock_path);
     // A watchdog of 1.5 s: fed every 0.5 s while healthy.
     let mut live = start_service(
-        &fx,
-        &map,
+        fx,
+        map,
         t.path(),
         Some(&sock_path),
         &[("WATCHDOG_USEC", "1500000")],
@@ -270,20 +290,15 @@ fn a_ten_second_link_loss_drops_frames_by_reason_and_the_service_goes_on() {
 
 #[test]
 fn the_service_finds_on_a_live_flight_what_replay_finds_in_its_recording() {
-    let _serial = one_at_a_time();
-    let fx = mapdelta_testdata::require_shared!("fixtures/chimney");
-    if !mapdelta_testdata::python_peers() {
-        return;
-    }
-    let t = tempfile::tempdir().expect("tempdir");
-    let map = build_site_map(&fx, t.path());
+    let Some(setup) = live_setup() else { return };
+    let (fx, t, map) = (&setup.fx, &setup.t, &setup.map);
     let flight = fx.join("flights/change");
 
     let reference = t.path().join("replay.jsonl");
     let o = bin()
         .arg("replay")
         .arg("--map")
-        .arg(&map)
+        .arg(map)
         .arg("--flight")
         .arg(&flight)
         .arg("--rig")
@@ -301,7 +316,7 @@ fn the_service_finds_on_a_live_flight_what_replay_finds_in_its_recording() {
     let sock_path = t.path().join("notify.sock");
     let notices = collect_notices(&sock_path);
     let started = Instant::now();
-    let mut live = start_service(&fx, &map, t.path(), Some(&sock_path), &[]);
+    let mut live = start_service(fx, map, t.path(), Some(&sock_path), &[]);
     play(&flight, &live, &[]);
     wait_for_outcomes(&live, 12);
     let latency_s = started.elapsed().as_secs_f64();
@@ -458,18 +473,20 @@ fn kill_9_at_random_points_loses_no_acknowledged_record() {
                 .unwrap_or_else(|e| panic!("trial {trial}: record {i} is not whole: {e}"));
         }
         // A line in the JSON-lines output was written after its journal append returned: each
-        // is acknowledged, so each must be in the journal.
+        // is acknowledged, so each must be in the journal, in order (the journal may hold a
+        // record or two more: appended, then killed before the line was written).
         let acknowledged = json_lines(&jsonl);
-        let journaled: Vec<serde_json::Value> = records
-            .iter()
-            .map(|r| serde_json::from_slice(&r.payload).expect("json"))
-            .collect();
+        let mut pending = acknowledged.iter().peekable();
+        for r in &records {
+            let v: serde_json::Value = serde_json::from_slice(&r.payload).expect("json");
+            if pending.peek() == Some(&&v) {
+                pending.next();
+            }
+        }
         assert!(
-            acknowledged.len() <= journaled.len()
-                && acknowledged.iter().zip(&journaled).all(|(a, j)| a == j),
-            "trial {trial}: {} acknowledged, {} journaled",
-            acknowledged.len(),
-            journaled.len()
+            pending.peek().is_none(),
+            "trial {trial}: an acknowledged line is not in the journal: {:?}",
+            pending.peek()
         );
         let log = std::fs::read_to_string(&log_path).unwrap_or_default();
         assert!(!log.contains("panicked"), "trial {trial}:\n{log}");

@@ -36,6 +36,16 @@ struct FrameOutcome<'a> {
     message: Option<&'a str>,
 }
 
+/// The last byte of a file, if it has one.
+fn last_byte(path: &Path) -> Option<u8> {
+    use std::io::{Read, Seek, SeekFrom};
+    let mut f = std::fs::File::open(path).ok()?;
+    f.seek(SeekFrom::End(-1)).ok()?;
+    let mut b = [0u8; 1];
+    f.read_exact(&mut b).ok()?;
+    Some(b[0])
+}
+
 /// The journal's settings from `[journal]`.
 pub fn journal_config(s: &JournalSection) -> JournalConfig {
     JournalConfig {
@@ -83,7 +93,15 @@ impl JournalSink {
                         path: p.to_path_buf(),
                         source,
                     })?;
-                Some((p.to_path_buf(), std::io::BufWriter::new(f)))
+                let mut out = std::io::BufWriter::new(f);
+                // A line torn by a crash is ended, so the next record starts a line of its own.
+                if last_byte(p).is_some_and(|b| b != b'\n') {
+                    out.write_all(b"\n").map_err(|source| SinkError::Io {
+                        path: p.to_path_buf(),
+                        source,
+                    })?;
+                }
+                Some((p.to_path_buf(), out))
             }
             None => None,
         };

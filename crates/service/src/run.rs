@@ -309,18 +309,10 @@ pub fn in_flight(c: &CounterSnapshot) -> u64 {
 
 /// Opens the map and verifies it whole before any frame.
 fn open_map(path: &Path) -> Result<Map, ServiceError> {
-    let err = |source| ServiceError::Map {
+    let (map, took) = Map::open_verified(path).map_err(|source| ServiceError::Map {
         path: path.to_path_buf(),
         source,
-    };
-    let start = Instant::now();
-    let map = Map::open(path).map_err(err)?;
-    map.verify().map_err(err)?;
-    tracing::info!(
-        map = %path.display(),
-        points = map.len(),
-        verify_ms = start.elapsed().as_secs_f64() * 1e3,
-        "map opened and verified"
-    );
+    })?;
+    tracing::info!(map = %path.display(), points = map.len(), verify_ms = took.as_secs_f64() * 1e3, "map opened and verified");
     Ok(map)
 }

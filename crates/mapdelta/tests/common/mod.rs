@@ -14,9 +14,9 @@ pub fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
 }
 
-/// Builds a development site's map (`fx` = `../shared/fixtures/<site>`) into `dir/site.mdm`
-/// with `mapdelta map build` and its defaults, as a user would.
-pub fn build_site_map(fx: &Path, dir: &Path) -> PathBuf {
+/// Builds a development site's map (`fx` = `../shared/fixtures/<site>`) into `out` with
+/// `mapdelta map build` and its defaults (free space included), as a user would.
+pub fn build_site_map(fx: &Path, out: &Path) -> PathBuf {
     let origin: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(fx.join("geo_origin.json")).expect("geo_origin.json"),
     )
@@ -25,7 +25,7 @@ pub fn build_site_map(fx: &Path, dir: &Path) -> PathBuf {
         "{},{},{}",
         origin["lat_deg"], origin["lon_deg"], origin["h_ellipsoid_m"]
     );
-    let map = dir.join("site.mdm");
+    let map = out.to_path_buf();
     let o = bin()
         .args(["map", "build", "--colmap"])
         .arg(fx.join("map/sparse"))
