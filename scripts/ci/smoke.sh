@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Smoke-run a (cross-built) mapdelta binary under qemu-user: the main job (`mapdelta demo`:
-# build, verify and inspect the bundled map, then simulate a flight over it).
+# build, verify and inspect the bundled map, then replay the bundled recorded flight through
+# the real pipeline and score it).
 # Usage: smoke.sh BIN TARGET OUTDIR
 set -euo pipefail
 bin=$1; target=$2; out=$3
@@ -10,5 +11,6 @@ case "$target" in
   *) run=() ;;
 esac
 "${run[@]}" "$bin" --version
-"${run[@]}" "$bin" demo --out "$out" --frames 3 | tee "$out/demo.log"
-grep -q '^precision=' "$out/demo.log"
+"${run[@]}" "$bin" demo --out "$out" | tee "$out/demo.log"
+grep -q '^score (IoU >= 0.5): change frames 5: TP [45] FP 0' "$out/demo.log"
+grep -q '^changes found: 1' "$out/demo.log"

@@ -4,8 +4,11 @@
 //! 1. `map build` on the bundled COLMAP fixture (`tests/fixtures/colmap/chimney-small`, a real
 //!    COLMAP 3.8 model of the chimney scene, 6 images) with the origin from its `geo_origin.json`;
 //! 2. `map verify` and `map inspect` on the written map;
-//! 3. `sim --trial 2` on that map: simulated views with a new object under the thesis's
-//!    "Trial 2" noise, scored against their ground truth.
+//! 3. `replay --eval` of the bundled recorded flight (`tests/fixtures/flights/chimney-change-5`:
+//!    five frames and the PX4 `.tlog` of a real flight over the site, with a new object) through
+//!    the real pipeline (SIFT, directed matching, the multi-view test, change tracks,
+//!    classification): what changed, the score against the bundled ground truth, and the
+//!    annotated images. (The thesis simulator is `mapdelta sim`.)
 
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
@@ -23,16 +26,22 @@ pub struct Args {
     /// Output folder (created): the map file and the simulator's output.
     #[arg(long, default_value_os_t = std::env::temp_dir().join("mapdelta-demo"))]
     out: PathBuf,
-    /// Simulator seed.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Number of simulated frames.
-    #[arg(long, default_value_t = 6)]
-    frames: usize,
+    /// The bundled recorded flight (frames.csv, frames/, flight.tlog, ground_truth.json).
+    #[arg(long, default_value_os_t = repo_path("tests/fixtures/flights/chimney-change-5"))]
+    flight: PathBuf,
+    /// The camera-and-mount file of the flight.
+    #[arg(long, default_value_os_t = repo_path("config/rig.toml"))]
+    rig: PathBuf,
+}
+
+fn repo_path(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(rel)
 }
 
 fn default_fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/colmap/chimney-small")
+    repo_path("tests/fixtures/colmap/chimney-small")
 }
 
 /// Parses a subcommand's own arguments, so the demo runs exactly what a user would.
@@ -95,21 +104,27 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         os("inspect"),
         map_file.clone().into_os_string(),
     ])?)?;
-    outln!("== sim --trial 2");
-    crate::cmd_sim::run(sub(&[
-        os("sim"),
-        os("--trial"),
-        os("2"),
+    outln!("== replay --eval {}", args.flight.display());
+    let annotated = args.out.join("annotated");
+    crate::cmd_replay::run(sub(&[
+        os("replay"),
         os("--map"),
         map_file.into_os_string(),
-        os("--seed"),
-        os(&args.seed.to_string()),
-        os("--frames"),
-        os(&args.frames.to_string()),
+        os("--flight"),
+        args.flight.clone().into_os_string(),
+        os("--rig"),
+        args.rig.clone().into_os_string(),
         os("--out"),
-        args.out.join("sim").into_os_string(),
+        args.out.join("detections.jsonl").into_os_string(),
+        os("--speed"),
+        os("max"),
+        os("--eval"),
         os("--annotate"),
+        annotated.clone().into_os_string(),
+        os("--summary-json"),
+        args.out.join("summary.json").into_os_string(),
     ])?)?;
+    outln!("annotated images in {}", annotated.display());
     outln!("demo output in {}", args.out.display());
     Ok(())
 }
