@@ -1127,6 +1127,32 @@ mod tests {
     }
 
     #[test]
+    fn the_summary_counts_what_a_resync_skipped() {
+        let summary = RunSummary {
+            counters: CounterSnapshot::default(),
+            stage_medians_us: std::collections::BTreeMap::new(),
+            tlog: TlogStats {
+                messages: 2101,
+                bad_crc: 1,
+                resyncs: 1,
+                bytes_skipped: 13_650,
+                ..TlogStats::default()
+            },
+            ingest: IngestStats::default(),
+            timeline: crate::timeline::TimelineStats {
+                outliers: 2,
+                out_of_order: 3,
+            },
+            wall_s: 1.0,
+        };
+        let text = summary.to_string();
+        assert!(
+            text.contains("bad crc 1, truncated 0, unknown 0, 1 resyncs skipping 13650 bytes, 3 stamps out of order, 2 implausible"),
+            "{text}"
+        );
+    }
+
+    #[test]
     fn pacing_never_schedules_past_the_end_of_the_recording() {
         let start = Instant::now();
         let p = Pacing {
