@@ -358,3 +358,56 @@ fn replay_at_recorded_speed_accounts_for_every_frame() {
     }
     assert!(n("processed") >= 1);
 }
+
+/// The bundled short flights (`tests/fixtures/flights`) against the bundled small map: the
+/// real pipeline on real frames from a fresh clone, without `../shared` (floors one detection
+/// below today's figures, in `tests/fixtures/flights/README.md`).
+#[test]
+fn the_bundled_flights_score_from_a_fresh_clone() {
+    let t = tempfile::tempdir().expect("tempdir");
+    let map = t.path().join("small.mdm");
+    let o = bin()
+        .args(["map", "build", "--colmap"])
+        .arg(root().join("tests/fixtures/colmap/chimney-small/sparse"))
+        .args(["--origin", "30.2862,-97.7365,180.0", "--out"])
+        .arg(&map)
+        .output()
+        .expect("map build");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // (flight, least true positives, most false regions on change-free frames)
+    for (flight, min_tp, max_false) in [
+        ("chimney-change-5", 4, 0),
+        ("chimney-lighting-4", 2, 0),
+        ("chimney-nochange-5", 0, 1),
+    ] {
+        let dir = root().join("tests/fixtures/flights").join(flight);
+        let out = t.path().join(format!("{flight}.jsonl"));
+        let o = bin()
+            .arg("replay")
+            .arg("--map")
+            .arg(&map)
+            .arg("--flight")
+            .arg(&dir)
+            .arg("--rig")
+            .arg(root().join("config/rig.toml"))
+            .arg("--config")
+            .arg(root().join("config/mapdelta.toml"))
+            .arg("--out")
+            .arg(&out)
+            .args(["--speed", "max"])
+            .output()
+            .expect("replay");
+        assert!(
+            o.status.success(),
+            "{flight}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let gt = GroundTruth::from_file(&dir.join("ground_truth.json")).expect("ground truth");
+        let (dets, _) = read_records(&out).expect("records");
+        let s = score(&gt, &dets, 0.5);
+        println!("{flight}: {s}");
+        assert!(s.tp() >= min_tp, "{flight}: {s}");
+        assert_eq!(s.fp_change(), 0, "{flight}: {s}");
+        assert!(s.false_regions() <= max_false, "{flight}: {s}");
+    }
+}
