@@ -82,12 +82,17 @@ fn records_acknowledged_before_a_kill_9_survive_it() {
         let reader = std::thread::Builder::new()
             .name("writer-acks".into())
             .spawn(move || {
+                // Only whole lines count: the kill can cut the last one short.
                 let mut acks = Vec::new();
-                for line in BufReader::new(stdout).lines() {
-                    let Ok(line) = line else { break };
-                    if let Some(n) = line.strip_prefix("ack ") {
+                let mut reader = BufReader::new(stdout);
+                let mut line = Vec::new();
+                while matches!(reader.read_until(b'\n', &mut line), Ok(n) if n > 0) {
+                    let whole = line.last() == Some(&b'\n');
+                    let text = String::from_utf8_lossy(&line);
+                    if let (true, Some(n)) = (whole, text.trim_end().strip_prefix("ack ")) {
                         acks.push(n.parse::<u64>().expect("ack number"));
                     }
+                    line.clear();
                 }
                 acks
             })
