@@ -1,19 +1,17 @@
-//! Frame sources: a recorded flight directory and a watched directory a camera writes into.
-//! (V4L2 capture is not implemented yet.)
+//! Frame sources: a recorded flight directory, and the pieces a live source shares with it
+//! (the service's watched camera folder is `mapdelta_service::camera::DirCamera`).
 //!
 //! A source lists [`SourceFrame`]s (a sequence number, how to find its exposure time, and
 //! where the encoded image is) and hands on [`FrameBytes`]: the source stage reads the image
 //! file ([`SourceFrame::load`]), so no later stage does I/O. Decoding is compute and happens
 //! on the compute pool.
 
-use std::collections::{BTreeMap, HashSet};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::time::Duration;
 
 use mapdelta_mav::ingest::{read_frames_csv, FrameRow, FramesCsvError};
 use mapdelta_mav::message::StampedMessage;
 use mapdelta_mav::tlog::{TlogError, TlogReader, TlogReaderConfig, TlogStats};
-use tokio::sync::mpsc;
 
 /// A flight directory or watched directory that cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -299,111 +297,6 @@ pub fn is_image_name(path: &Path) -> bool {
         .is_some_and(|e| matches!(e.as_str(), "jpg" | "jpeg" | "png"))
 }
 
-/// A poll-based watcher of a directory a camera writes images into. A file is reported once,
-/// after its size was seen unchanged on two consecutive polls (so a file being written is
-/// not read half-way). Files whose names carry no sequence number are skipped and counted.
-#[derive(Debug)]
-pub struct DirWatcher {
-    dir: PathBuf,
-    reported: HashSet<PathBuf>,
-    /// Size seen on the previous poll, for files not yet reported.
-    pending: BTreeMap<PathBuf, u64>,
-    unnumbered: HashSet<PathBuf>,
-}
-
-impl DirWatcher {
-    /// Watches `dir`. Files already present are reported on the second poll, like new ones.
-    pub fn new(dir: &Path) -> Result<Self, SourceError> {
-        if !dir.is_dir() {
-            return Err(SourceError::Missing {
-                path: dir.to_path_buf(),
-                what: "watched directory",
-            });
-        }
-        Ok(Self {
-            dir: dir.to_path_buf(),
-            reported: HashSet::new(),
-            pending: BTreeMap::new(),
-            unnumbered: HashSet::new(),
-        })
-    }
-
-    /// Files skipped because their names have no sequence number.
-    pub fn unnumbered(&self) -> usize {
-        self.unnumbered.len()
-    }
-
-    /// One poll: the images that became complete since the last poll, ordered by sequence
-    /// number.
-    pub fn poll(&mut self) -> Result<Vec<SourceFrame>, SourceError> {
-        let entries = std::fs::read_dir(&self.dir).map_err(|source| SourceError::List {
-            path: self.dir.clone(),
-            source,
-        })?;
-        let mut ready = Vec::new();
-        let mut still_pending = BTreeMap::new();
-        for entry in entries.flatten() {
-            let path = entry.path();
-            if !is_image_name(&path) || self.reported.contains(&path) {
-                continue;
-            }
-            let Ok(meta) = entry.metadata() else { continue };
-            if !meta.is_file() {
-                continue;
-            }
-            let Some(seq) = seq_from_filename(&path) else {
-                if self.unnumbered.insert(path.clone()) {
-                    tracing::warn!(path = %path.display(), "image without a sequence number in its name: skipped");
-                }
-                continue;
-            };
-            let size = meta.len();
-            match self.pending.get(&path) {
-                Some(&prev) if prev == size && size > 0 => {
-                    self.reported.insert(path.clone());
-                    ready.push(SourceFrame {
-                        seq,
-                        time: FrameTime::Trigger,
-                        data: FrameData::File(path),
-                    });
-                }
-                _ => {
-                    still_pending.insert(path, size);
-                }
-            }
-        }
-        self.pending = still_pending;
-        ready.sort_by_key(|f| f.seq);
-        Ok(ready)
-    }
-}
-
-/// Polls `watcher` every `interval`, reads each new image file and sends the frame into `tx`
-/// (without waiting when the queue is full: such frames are returned through `on_full`, to
-/// be counted). Ends when the receiver is gone; returns the first listing error.
-pub async fn watch_directory(
-    mut watcher: DirWatcher,
-    interval: Duration,
-    tx: mpsc::Sender<FrameBytes>,
-    mut on_full: impl FnMut(FrameBytes) + Send,
-) -> Result<(), SourceError> {
-    let mut ticker = tokio::time::interval(interval);
-    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Skip);
-    loop {
-        ticker.tick().await;
-        if tx.is_closed() {
-            return Ok(());
-        }
-        for frame in watcher.poll()? {
-            match tx.try_send(frame.load().await) {
-                Ok(()) => {}
-                Err(mpsc::error::TrySendError::Full(f)) => on_full(f),
-                Err(mpsc::error::TrySendError::Closed(_)) => return Ok(()),
-            }
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -527,51 +420,5 @@ mod tests {
             .read_telemetry(TlogReaderConfig::default())
             .expect_err("empty tlog");
         assert!(err.to_string().contains("flight.tlog"), "{err}");
-    }
-
-    #[test]
-    fn watcher_reports_complete_numbered_images_once() {
-        let t = tempfile::tempdir().expect("tempdir");
-        let d = t.path();
-        let mut w = DirWatcher::new(d).expect("dir");
-        std::fs::write(d.join("0002.jpg"), b"abc").expect("write");
-        std::fs::write(d.join("0001.jpg"), b"abcd").expect("write");
-        std::fs::write(d.join("notes.txt"), b"x").expect("write");
-        std::fs::write(d.join("photo.jpg"), b"x").expect("write");
-        // First sight: sizes recorded, nothing reported yet.
-        assert!(w.poll().expect("poll").is_empty());
-        // 0002 grows between polls: still being written.
-        std::fs::write(d.join("0002.jpg"), b"abcdef").expect("write");
-        let got = w.poll().expect("poll");
-        assert_eq!(got.len(), 1);
-        assert_eq!(got[0].seq, 1);
-        assert_eq!(got[0].time, FrameTime::Trigger);
-        let got = w.poll().expect("poll");
-        assert_eq!(got.iter().map(|f| f.seq).collect::<Vec<_>>(), vec![2]);
-        assert!(w.poll().expect("poll").is_empty());
-        assert_eq!(w.unnumbered(), 1);
-        assert!(DirWatcher::new(&d.join("missing")).is_err());
-    }
-
-    #[tokio::test(start_paused = true)]
-    async fn watch_task_sends_new_files() {
-        let t = tempfile::tempdir().expect("tempdir");
-        let w = DirWatcher::new(t.path()).expect("dir");
-        std::fs::write(t.path().join("0005.png"), b"png?").expect("write");
-        let (tx, mut rx) = mpsc::channel(4);
-        let task = tokio::spawn(watch_directory(w, Duration::from_millis(100), tx, |_| {}));
-        let f = tokio::time::timeout(Duration::from_secs(5), rx.recv())
-            .await
-            .expect("within 5 s")
-            .expect("a frame");
-        assert_eq!(f.seq, 5);
-        assert_eq!(f.time, FrameTime::Trigger);
-        assert_eq!(f.encoded.expect("read by the source"), b"png?");
-        drop(rx);
-        let r = tokio::time::timeout(Duration::from_secs(5), task)
-            .await
-            .expect("task ends when the receiver is gone")
-            .expect("join");
-        assert!(r.is_ok());
     }
 }
