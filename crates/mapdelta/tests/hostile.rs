@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 mod common;
 
-use common::{bin, build_site_map, kill, root};
+use common::{bin, build_site_map, kill, root, small_map};
 
 fn run(args: &[&std::ffi::OsStr]) -> Output {
     bin().args(args).output().expect("run mapdelta")
@@ -61,24 +61,6 @@ fn jpeg(w: u32, h: u32) -> Vec<u8> {
         .write_to(&mut out, image::ImageFormat::Jpeg)
         .expect("encode jpeg");
     out.into_inner()
-}
-
-/// Builds the bundled COLMAP fixture into `dir/small.mdm`.
-fn small_map(dir: &Path) -> PathBuf {
-    let out = dir.join("small.mdm");
-    let sparse = root().join("tests/fixtures/colmap/chimney-small/sparse");
-    let o = run(&[
-        "map".as_ref(),
-        "build".as_ref(),
-        "--colmap".as_ref(),
-        sparse.as_os_str(),
-        "--origin".as_ref(),
-        "30.2862,-97.7365,180.0".as_ref(),
-        "--out".as_ref(),
-        out.as_os_str(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    out
 }
 
 /// A flight folder that opens (a header-only frames.csv, an empty tlog): what replay reads

@@ -17,7 +17,7 @@ use mapdelta_pipeline::sink::read_records;
 
 mod common;
 
-use common::{bin, build_site_map, root};
+use common::{bin, build_site_map, root, small_map};
 
 fn site_dir(site: &str) -> PathBuf {
     mapdelta_testdata::shared_root().join("fixtures").join(site)
@@ -365,15 +365,7 @@ fn replay_at_recorded_speed_accounts_for_every_frame() {
 #[test]
 fn the_bundled_flights_score_from_a_fresh_clone() {
     let t = tempfile::tempdir().expect("tempdir");
-    let map = t.path().join("small.mdm");
-    let o = bin()
-        .args(["map", "build", "--colmap"])
-        .arg(root().join("tests/fixtures/colmap/chimney-small/sparse"))
-        .args(["--origin", "30.2862,-97.7365,180.0", "--out"])
-        .arg(&map)
-        .output()
-        .expect("map build");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let map = small_map(t.path());
     // (flight, least true positives, most false regions on change-free frames)
     for (flight, min_tp, max_false) in [
         ("chimney-change-5", 4, 0),

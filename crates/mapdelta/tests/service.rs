@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{bin, build_site_map, free_udp_port, json_lines, kill, root};
+use common::{bin, build_site_map, free_udp_port, json_lines, kill, root, small_map};
 
 /// The real-time tests run one at a time: two flights streamed at once on a 2-core machine
 /// would make each other drop frames for overload.
@@ -383,20 +383,6 @@ fn the_service_finds_on_a_live_flight_what_replay_finds_in_its_recording() {
     assert!(all.contains("READY=1"), "{notices:?}");
     assert!(all.contains("STATUS="), "{notices:?}");
     assert!(all.contains("STOPPING=1"), "{notices:?}");
-}
-
-/// The bundled small map (`tests/fixtures/colmap/chimney-small`), built once per test.
-fn small_map(dir: &Path) -> PathBuf {
-    let out = dir.join("small.mdm");
-    let o = bin()
-        .args(["map", "build", "--colmap"])
-        .arg(root().join("tests/fixtures/colmap/chimney-small/sparse"))
-        .args(["--origin", "30.2862,-97.7365,180.0", "--out"])
-        .arg(&out)
-        .output()
-        .expect("map build");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    out
 }
 
 #[test]

@@ -41,6 +41,21 @@ pub fn build_site_map(fx: &Path, out: &Path) -> PathBuf {
     map
 }
 
+/// Builds the bundled COLMAP fixture (`tests/fixtures/colmap/chimney-small`) into
+/// `dir/small.mdm` with `mapdelta map build`.
+pub fn small_map(dir: &Path) -> PathBuf {
+    let out = dir.join("small.mdm");
+    let o = bin()
+        .args(["map", "build", "--colmap"])
+        .arg(root().join("tests/fixtures/colmap/chimney-small/sparse"))
+        .args(["--origin", "30.2862,-97.7365,180.0", "--out"])
+        .arg(&out)
+        .output()
+        .expect("map build");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    out
+}
+
 /// The JSON lines of a file (none if it does not exist yet); a torn last line is left out.
 pub fn json_lines(path: &Path) -> Vec<serde_json::Value> {
     let text = std::fs::read_to_string(path).unwrap_or_default();
